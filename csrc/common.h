@@ -1,0 +1,86 @@
+// Shared by every operator file: argument checks and the parallel loop.
+//
+// Only light ATen headers are included here (no torch/extension.h): each
+// translation unit that includes torch headers costs 20-40 s to compile on
+// two cores, and the full header set roughly doubles that.
+#pragma once
+
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/zeros.h>
+#include <ATen/ops/zeros_like.h>
+#include <c10/util/irange.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <cstdint>
+#include <string>
+
+namespace epc {
+
+// The Python layer validates arguments with friendlier messages; these checks
+// guard direct callers of torch.ops.epc.* so that no kernel ever sees a tensor
+// it could read out of bounds.
+inline void check_float_cpu(const at::Tensor& t, const char* name) {
+  TORCH_CHECK(t.defined(), "epc: argument '", name, "' is undefined");
+  TORCH_CHECK(t.device().is_cpu(), "epc: argument '", name,
+              "' must be a CPU tensor for the C++ kernel, got ", t.device());
+  TORCH_CHECK(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble,
+              "epc: argument '", name, "' must be float32 or float64, got ",
+              t.scalar_type());
+}
+
+inline void check_rank(const at::Tensor& t, int64_t rank, const char* name,
+                       const char* layout) {
+  TORCH_CHECK(t.dim() == rank, "epc: argument '", name, "' must have shape ",
+              layout, " (", rank, " dimensions), got ", t.sizes());
+}
+
+inline void check_same_dtype(const at::Tensor& a, const char* an,
+                             const at::Tensor& b, const char* bn) {
+  TORCH_CHECK(a.scalar_type() == b.scalar_type(), "epc: arguments '", an,
+              "' and '", bn, "' must have the same dtype, got ",
+              a.scalar_type(), " and ", b.scalar_type());
+}
+
+// flow (B,2,H,W) matching the batch and spatial size of `other` (B,*,H,W).
+inline void check_flow_like(const at::Tensor& flow, const at::Tensor& other,
+                            const char* other_name) {
+  check_float_cpu(flow, "flow");
+  check_rank(flow, 4, "flow", "(B, 2, H, W)");
+  TORCH_CHECK(flow.size(1) == 2,
+              "epc: argument 'flow' must have exactly 2 channels (u, v), got ",
+              flow.size(1));
+  TORCH_CHECK(flow.size(0) == other.size(0) && flow.size(2) == other.size(2) &&
+                  flow.size(3) == other.size(3),
+              "epc: argument 'flow' must have the batch and spatial size of '",
+              other_name, "' ", other.sizes(), ", got ", flow.sizes());
+  check_same_dtype(other, other_name, flow, "flow");
+}
+
+// Gradient tensors arriving from autograd have the output's shape.
+inline void check_grad(const at::Tensor& grad, at::IntArrayRef sizes,
+                       const char* name) {
+  check_float_cpu(grad, name);
+  TORCH_CHECK(grad.sizes() == sizes, "epc: argument '", name,
+              "' must have shape ", sizes, ", got ", grad.sizes());
+}
+
+// Placeholder returned by a backward operator for a gradient nobody asked
+// for: a zero-element tensor (the Python layer turns it into None).
+inline at::Tensor no_grad_placeholder(const at::Tensor& like) {
+  return at::empty({0}, like.options());
+}
+
+// Rows (b, i) of a (B, *, H, W) problem, split over threads. Chunks of at
+// least `grain` rows keep the per-chunk scratch buffers amortised.
+template <typename F>
+inline void parallel_rows(int64_t rows, int64_t work_per_row, const F& body) {
+  const int64_t grain = std::max<int64_t>(1, 32768 / std::max<int64_t>(1, work_per_row));
+  at::parallel_for(0, rows, grain, body);
+}
+
+}  // namespace epc

@@ -1,0 +1,69 @@
+// Bilinear backward warp (ops.md section 1): y = x sampled at p + flow(p).
+#include "bilinear.h"
+
+namespace epc {
+namespace {
+
+bool parse_padding(c10::string_view padding_mode) {
+  if (padding_mode == "zeros") return false;
+  if (padding_mode == "border") return true;
+  TORCH_CHECK(false, "epc.warp: argument 'padding_mode' must be 'zeros' or 'border', got '",
+              std::string(padding_mode), "'");
+}
+
+void check_warp_inputs(const at::Tensor& x, const at::Tensor& flow) {
+  check_float_cpu(x, "x");
+  check_rank(x, 4, "x", "(B, C, H, W)");
+  check_flow_like(flow, x, "x");
+}
+
+std::tuple<at::Tensor, at::Tensor> warp(const at::Tensor& x_in, const at::Tensor& flow_in,
+                                        c10::string_view padding_mode) {
+  check_warp_inputs(x_in, flow_in);
+  const bool border = parse_padding(padding_mode);
+  const at::Tensor x = x_in.contiguous(), flow = flow_in.contiguous();
+  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  at::Tensor y = at::empty({B, C, H, W}, x.options());
+  at::Tensor valid = at::empty({B, 1, H, W}, x.options());
+  if (B * H * W == 0) return {y, valid};
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::warp", [&] {
+    gather_planes(x.data_ptr<scalar_t>(), flow.data_ptr<scalar_t>(),
+                  y.data_ptr<scalar_t>(), valid.data_ptr<scalar_t>(), B, C, H, W, border);
+  });
+  return {y, valid};
+}
+
+std::tuple<at::Tensor, at::Tensor> warp_backward(const at::Tensor& grad_y_in,
+                                                 const at::Tensor& x_in,
+                                                 const at::Tensor& flow_in,
+                                                 c10::string_view padding_mode,
+                                                 bool need_x, bool need_flow) {
+  check_warp_inputs(x_in, flow_in);
+  check_grad(grad_y_in, x_in.sizes(), "grad_y");
+  check_same_dtype(grad_y_in, "grad_y", x_in, "x");
+  const bool border = parse_padding(padding_mode);
+  const at::Tensor x = x_in.contiguous(), flow = flow_in.contiguous();
+  const at::Tensor grad_y = grad_y_in.contiguous();
+  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  at::Tensor grad_x = need_x ? at::zeros_like(x) : no_grad_placeholder(x);
+  at::Tensor grad_flow = need_flow ? at::empty_like(flow) : no_grad_placeholder(flow);
+  if (B * H * W == 0) return {grad_x, grad_flow};
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::warp_backward", [&] {
+    const scalar_t* g = grad_y.data_ptr<scalar_t>();
+    const scalar_t* f = flow.data_ptr<scalar_t>();
+    if (need_x) scatter_planes(g, f, grad_x.data_ptr<scalar_t>(), B, C, H, W, border);
+    if (need_flow)
+      flow_gradient(g, x.data_ptr<scalar_t>(), f, grad_flow.data_ptr<scalar_t>(), B, C, H,
+                    W, border);
+  });
+  return {grad_x, grad_flow};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(epc, CPU, m) {
+  m.impl("warp", &warp);
+  m.impl("warp_backward", &warp_backward);
+}
+
+}  // namespace epc

@@ -1,0 +1,81 @@
+"""Builds the C++ extension epc_ops._C (see README, "Building").
+
+Environment variables:
+  EPC_SANITIZE=1   build with AddressSanitizer + UndefinedBehaviorSanitizer
+  EPC_PORTABLE=1   no -march=native (for a binary that must run on other CPUs)
+  EIGEN_INCLUDE_DIR  where Eigen lives, if not /usr/include/eigen3
+"""
+import glob
+import os
+import shutil
+import sys
+
+from setuptools import setup
+
+try:
+    from torch.utils.cpp_extension import BuildExtension, CppExtension
+except ImportError:
+    sys.exit(
+        "epc: torch must be installed before building the extension:\n"
+        "    pip install torch==2.13.0\n"
+        "then build with: pip install --no-build-isolation ."
+    )
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def find_eigen():
+    candidates = [os.environ.get("EIGEN_INCLUDE_DIR"), "/usr/include/eigen3", "/usr/local/include/eigen3"]
+    for path in candidates:
+        if path and os.path.isfile(os.path.join(path, "Eigen", "Dense")):
+            return path
+    sys.exit(
+        "epc: Eigen was not found (looked for Eigen/Dense in "
+        + ", ".join(p for p in candidates if p)
+        + ").\nInstall it with:  apt-get update && apt-get install -y libeigen3-dev\n"
+        "or point EIGEN_INCLUDE_DIR at an Eigen 3 include directory."
+    )
+
+
+def compile_flags():
+    flags = ["-O3", "-fno-math-errno", "-Wall", "-Wno-unknown-pragmas"]
+    if os.environ.get("EPC_PORTABLE") != "1":
+        flags.append("-march=native")
+    link = []
+    if os.environ.get("EPC_SANITIZE") == "1":
+        san = ["-fsanitize=address,undefined", "-fno-sanitize-recover=undefined", "-fno-omit-frame-pointer", "-g"]
+        flags = [f for f in flags if f != "-O3"] + ["-O1"] + san
+        link = san
+    return flags, link
+
+
+class BuildAndCopyInPlace(BuildExtension):
+    """Also copies the built library into the source tree's epc_ops/.
+
+    Without it, `python -m epc.train` run from a checkout would import the
+    checkout's epc_ops/ (the current directory comes first on sys.path),
+    which has no compiled library, instead of the installed one.
+    """
+
+    def run(self):
+        super().run()
+        for ext in self.extensions:
+            built = self.get_ext_fullpath(ext.name)
+            target = os.path.join(HERE, *ext.name.split(".")[:-1], os.path.basename(built))
+            if os.path.abspath(built) != os.path.abspath(target) and os.access(os.path.dirname(target), os.W_OK):
+                shutil.copyfile(built, target)
+
+
+cxx_flags, link_flags = compile_flags()
+setup(
+    ext_modules=[
+        CppExtension(
+            "epc_ops._C",
+            sorted(glob.glob("csrc/*.cpp")),
+            include_dirs=[os.path.join(HERE, "csrc"), find_eigen()],
+            extra_compile_args={"cxx": cxx_flags},
+            extra_link_args=link_flags,
+        )
+    ],
+    cmdclass={"build_ext": BuildAndCopyInPlace},
+)
