@@ -38,14 +38,15 @@ def find_eigen():
 
 
 def compile_flags():
-    flags = ["-O3", "-fno-math-errno", "-Wall", "-Wno-unknown-pragmas"]
+    # -fopenmp: at::parallel_for is inline OpenMP code; without it every kernel runs on one thread.
+    flags = ["-O3", "-fopenmp", "-fno-math-errno", "-Wall", "-Wno-psabi"]
     if os.environ.get("EPC_PORTABLE") != "1":
         flags.append("-march=native")
-    link = []
+    link = ["-fopenmp"]
     if os.environ.get("EPC_SANITIZE") == "1":
         san = ["-fsanitize=address,undefined", "-fno-sanitize-recover=undefined", "-fno-omit-frame-pointer", "-g"]
         flags = [f for f in flags if f != "-O3"] + ["-O1"] + san
-        link = san
+        link = link + san
     return flags, link
 
 

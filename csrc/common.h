@@ -17,6 +17,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <string>
 
 namespace epc {
@@ -73,6 +74,35 @@ inline void check_grad(const at::Tensor& grad, at::IntArrayRef sizes,
 // for: a zero-element tensor (the Python layer turns it into None).
 inline at::Tensor no_grad_placeholder(const at::Tensor& like) {
   return at::empty({0}, like.options());
+}
+
+// One cache line of T as a GCC/Clang vector: the compiler maps it onto one
+// AVX-512 register, two AVX2 registers or four SSE registers, whatever the
+// -march. load/store are unaligned.
+template <typename T>
+struct SimdOf;
+template <>
+struct SimdOf<float> {
+  typedef float type __attribute__((vector_size(64)));
+};
+template <>
+struct SimdOf<double> {
+  typedef double type __attribute__((vector_size(64)));
+};
+template <typename T>
+using Simd = typename SimdOf<T>::type;
+template <typename T>
+constexpr int64_t kSimdWidth = 64 / sizeof(T);
+
+template <typename T>
+inline Simd<T> load(const T* p) {
+  Simd<T> v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+template <typename T>
+inline void store(T* p, const Simd<T>& v) {
+  std::memcpy(p, &v, sizeof(v));
 }
 
 // Rows (b, i) of a (B, *, H, W) problem, split over threads. Chunks of at

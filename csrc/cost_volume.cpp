@@ -23,50 +23,42 @@ namespace epc {
 namespace {
 
 template <typename T>
-constexpr int64_t kBlock = 64 / sizeof(T);  // pixels per SIMD block (one cache line)
+constexpr int64_t kBlock = kSimdWidth<T>;  // pixels per SIMD block
 
 int64_t round_up(int64_t n, int64_t m) { return (n + m - 1) / m * m; }
 
 // Copies row `i` of every channel of a (C, H, W) map into dst (C rows of
-// `pitch` values), at column offset `left`, zero elsewhere; all zeros if i is
-// outside [0, H).
+// `pitch` values) at column offset `left`. The columns around it are never
+// written, so a buffer that starts zeroed keeps its zero padding.
 template <typename T>
-void copy_padded_rows(T* dst, const T* src, int64_t C, int64_t H, int64_t W, int64_t i,
-                      int64_t left, int64_t pitch) {
-  std::fill(dst, dst + C * pitch, T(0));
-  if (i < 0 || i >= H) return;
+void copy_rows(T* dst, const T* src, int64_t C, int64_t H, int64_t W, int64_t i, int64_t left,
+               int64_t pitch) {
   for (int64_t c = 0; c < C; ++c)
     std::copy(src + (c * H + i) * W, src + (c * H + i) * W + W, dst + c * pitch + left);
 }
 
-// out[t][v] = sum_c a[c*pitch_a + v] * b[c*pitch_b + t + v], t < TILE.
+// acc[t] = sum_c a[c*pitch_a + (0..VB)] * b[c*pitch_b + t + (0..VB)], t < TILE.
 template <typename T, int TILE>
-inline void correlate_tile(const T* a, int64_t pitch_a, const T* b, int64_t pitch_b,
-                           int64_t C, T (&out)[TILE][kBlock<T>]) {
-  constexpr int64_t VB = kBlock<T>;
-  T acc[TILE][VB] = {};
+inline void correlate_tile(const T* a, int64_t pitch_a, const T* b, int64_t pitch_b, int64_t C,
+                           Simd<T> (&acc)[TILE]) {
+  for (int t = 0; t < TILE; ++t) acc[t] = Simd<T>{};
   for (int64_t c = 0; c < C; ++c) {
-    const T* ac = a + c * pitch_a;
+    const Simd<T> av = load(a + c * pitch_a);
     const T* bc = b + c * pitch_b;
-    for (int t = 0; t < TILE; ++t)
-      for (int64_t v = 0; v < VB; ++v) acc[t][v] += ac[v] * bc[t + v];
+    for (int t = 0; t < TILE; ++t) acc[t] += av * load(bc + t);
   }
-  for (int t = 0; t < TILE; ++t)
-    for (int64_t v = 0; v < VB; ++v) out[t][v] = acc[t][v];
 }
 
-// acc[c*pitch_acc + v] += sum_t g[t][v] * f[c*pitch_f + STEP*t + v], t < TILE.
+// acc[c*pitch_acc + (0..VB)] += sum_t g[t] * f[c*pitch_f + STEP*t + (0..VB)], t < TILE.
 template <typename T, int TILE, int STEP>
-inline void accumulate_tile(const T (&g)[TILE][kBlock<T>], const T* f, int64_t pitch_f,
-                            T* acc, int64_t pitch_acc, int64_t C) {
-  constexpr int64_t VB = kBlock<T>;
+inline void accumulate_tile(const Simd<T> (&g)[TILE], const T* f, int64_t pitch_f, T* acc,
+                            int64_t pitch_acc, int64_t C) {
   for (int64_t c = 0; c < C; ++c) {
     const T* fc = f + c * pitch_f;
-    T sum[VB] = {};
-    for (int t = 0; t < TILE; ++t)
-      for (int64_t v = 0; v < VB; ++v) sum[v] += g[t][v] * fc[STEP * t + v];
+    Simd<T> sum = g[0] * load(fc);
+    for (int t = 1; t < TILE; ++t) sum += g[t] * load(fc + STEP * t);
     T* ac = acc + c * pitch_acc;
-    for (int64_t v = 0; v < VB; ++v) ac[v] += sum[v];
+    store(ac, load(ac) + sum);
   }
 }
 
@@ -93,28 +85,30 @@ void cost_volume_forward_kernel(const T* f1, const T* f2, T* out, const Geometry
   const int64_t HW = g.H * g.W, D = g.D;
   const T inv_c = T(1) / static_cast<T>(g.C);
   parallel_rows(g.B * g.H, g.C * g.W * D * D, [&](int64_t begin, int64_t end) {
-    std::vector<T> f1row(g.C * g.Wv), f2rows(g.C * g.pitch);
+    std::vector<T> f1row(g.C * g.Wv), f2rows(g.C * g.pitch);  // zeroed: padding stays 0
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / g.H, i = r % g.H;
       const T* f1b = f1 + b * g.C * HW;
       const T* f2b = f2 + b * g.C * HW;
-      copy_padded_rows(f1row.data(), f1b, g.C, g.H, g.W, i, 0, g.Wv);
+      copy_rows(f1row.data(), f1b, g.C, g.H, g.W, i, 0, g.Wv);
       for (int64_t dy = -g.d; dy <= g.d; ++dy) {
         T* out_k0 = out + ((b * D * D + (dy + g.d) * D) * g.H + i) * g.W;  // (k = first dx)
         if (i + dy < 0 || i + dy >= g.H) {
           for (int64_t t = 0; t < D; ++t) std::fill(out_k0 + t * HW, out_k0 + t * HW + g.W, T(0));
           continue;
         }
-        copy_padded_rows(f2rows.data(), f2b, g.C, g.H, g.W, i + dy, g.d, g.pitch);
+        copy_rows(f2rows.data(), f2b, g.C, g.H, g.W, i + dy, g.d, g.pitch);
         for (int64_t jb = 0; jb < g.Wv; jb += VB) {
           const int64_t nv = std::min(VB, g.W - jb);
           for_each_tile(D, [&]<int TILE>(int64_t t0) {
-            T tile[TILE][VB];
+            Simd<T> tile[TILE];
             correlate_tile<T, TILE>(f1row.data() + jb, g.Wv, f2rows.data() + jb + t0, g.pitch,
                                     g.C, tile);
             for (int t = 0; t < TILE; ++t) {
               T* o = out_k0 + (t0 + t) * HW + jb;
-              for (int64_t v = 0; v < nv; ++v) o[v] = tile[t][v] * inv_c;
+              const Simd<T> scaled = tile[t] * inv_c;
+              if (nv == VB) store(o, scaled);
+              else for (int64_t v = 0; v < nv; ++v) o[v] = scaled[v];
             }
           });
         }
@@ -136,15 +130,13 @@ void cost_volume_grad_f1_kernel(const T* grad, const T* f2, T* grad_f1, const Ge
       std::fill(acc.begin(), acc.end(), T(0));
       for (int64_t dy = -g.d; dy <= g.d; ++dy) {
         if (i + dy < 0 || i + dy >= g.H) continue;
-        copy_padded_rows(f2rows.data(), f2 + b * g.C * HW, g.C, g.H, g.W, i + dy, g.d, g.pitch);
+        copy_rows(f2rows.data(), f2 + b * g.C * HW, g.C, g.H, g.W, i + dy, g.d, g.pitch);
         // The D rows g[k, i, :] with k = (dy+d)D + t are planes t of a (D, H, W) map.
-        copy_padded_rows(grows.data(), grad + (b * D * D + (dy + g.d) * D) * HW, D, g.H, g.W, i,
-                         0, g.Wv);
+        copy_rows(grows.data(), grad + (b * D * D + (dy + g.d) * D) * HW, D, g.H, g.W, i, 0, g.Wv);
         for (int64_t jb = 0; jb < g.Wv; jb += VB) {
           for_each_tile(D, [&]<int TILE>(int64_t t0) {
-            T gt[TILE][VB];
-            for (int t = 0; t < TILE; ++t)
-              for (int64_t v = 0; v < VB; ++v) gt[t][v] = grows[(t0 + t) * g.Wv + jb + v];
+            Simd<T> gt[TILE];
+            for (int t = 0; t < TILE; ++t) gt[t] = load(grows.data() + (t0 + t) * g.Wv + jb);
             accumulate_tile<T, TILE, 1>(gt, f2rows.data() + jb + t0, g.pitch, acc.data() + jb,
                                         g.Wv, g.C);
           });
@@ -172,17 +164,15 @@ void cost_volume_grad_f2_kernel(const T* grad, const T* f1, T* grad_f2, const Ge
       for (int64_t dy = -d; dy <= d; ++dy) {
         const int64_t i = ii - dy;
         if (i < 0 || i >= g.H) continue;
-        copy_padded_rows(f1rows.data(), f1 + b * g.C * HW, g.C, g.H, g.W, i, d, g.pitch);
-        copy_padded_rows(grows.data(), grad + (b * D * D + (dy + d) * D) * HW, D, g.H, g.W, i, d,
-                         g.pitch);
+        copy_rows(f1rows.data(), f1 + b * g.C * HW, g.C, g.H, g.W, i, d, g.pitch);
+        copy_rows(grows.data(), grad + (b * D * D + (dy + d) * D) * HW, D, g.H, g.W, i, d, g.pitch);
         // Output column jj pulls source column j = jj - dx = jj + d - t, i.e.
         // padded column jj + 2d - t: tile t0 starts at jj + 2d - t0, step -1.
         for (int64_t jb = 0; jb < g.Wv; jb += VB) {
           for_each_tile(D, [&]<int TILE>(int64_t t0) {
             const int64_t base = jb + 2 * d - t0;
-            T gt[TILE][VB];
-            for (int t = 0; t < TILE; ++t)
-              for (int64_t v = 0; v < VB; ++v) gt[t][v] = grows[(t0 + t) * g.pitch + base - t + v];
+            Simd<T> gt[TILE];
+            for (int t = 0; t < TILE; ++t) gt[t] = load(grows.data() + (t0 + t) * g.pitch + base - t);
             accumulate_tile<T, TILE, -1>(gt, f1rows.data() + base, g.pitch, acc.data() + jb,
                                          g.Wv, g.C);
           });

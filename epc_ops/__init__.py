@@ -4,6 +4,8 @@ PWC cost volume and HMP rigid-flow projection.
 Each public function runs the C++ kernel (``torch.ops.epc.*``) for CPU tensors
 and the pure-PyTorch reference in :mod:`epc_ops.reference` on any other device.
 """
+import torch  # noqa: F401  (loads libc10 and libtorch, which _C links against)
+
 try:
     from . import _C  # noqa: F401  (loading the library registers torch.ops.epc.*)
 except ImportError as error:  # pragma: no cover - exercised only on a broken install

@@ -43,7 +43,7 @@ def _bilinear_corners(flow, border):
                            (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
         xi, yi = x0 + dx, y0 + dy
         inside = active & (xi >= 0) & (xi <= W - 1) & (yi >= 0) & (yi <= H - 1)
-        index = (yi.clamp(0, H - 1) * W + xi.clamp(0, W - 1)).long().view(B, H * W)
+        index = (yi.clamp(0, H - 1) * W + xi.clamp(0, W - 1)).long().reshape(B, H * W)
         corners.append((index, weight, inside))
     return corners, valid.unsqueeze(1).to(flow.dtype)
 
@@ -93,7 +93,7 @@ def rigid_flow(depth, K, T, min_depth=MIN_PROJECTED_DEPTH):
     xs, ys = _pixel_grid(H, W, depth)
     pixels = torch.stack([xs.expand(H, W), ys.expand(H, W), torch.ones_like(xs).expand(H, W)])
     pixels = pixels.view(1, 3, H * W)
-    camera = torch.linalg.inv(K) @ pixels * depth.view(B, 1, H * W)
+    camera = torch.linalg.inv(K) @ pixels * depth.reshape(B, 1, H * W)
     moved = T[:, :3, :3] @ camera + T[:, :3, 3:]
     projected = K @ moved
     z = projected[:, 2:3].clamp(min=min_depth)

@@ -1,0 +1,38 @@
+import doctest
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import epc_ops
+import epc_ops.ops
+
+
+def test_docstring_examples_run():
+    result = doctest.testmod(epc_ops.ops, raise_on_error=False)
+    assert result.attempted >= 5 and result.failed == 0
+
+
+def test_every_operator_and_its_backward_is_registered():
+    for name in ["warp", "splat", "cost_volume", "rigid_flow"]:
+        assert hasattr(torch.ops.epc, name) and hasattr(torch.ops.epc, name + "_backward")
+
+
+def test_broken_build_fails_with_rebuild_instructions(tmp_path):
+    # A copy of the package without its compiled library.
+    package = tmp_path / "epc_ops"
+    package.mkdir()
+    for source in ["__init__.py", "ops.py", "reference.py", "_checks.py"]:
+        (package / source).write_text((__import__("pathlib").Path(epc_ops.__file__).parent / source).read_text())
+    result = subprocess.run([sys.executable, "-c", "import epc_ops"], cwd=tmp_path, capture_output=True, text=True)
+    assert result.returncode != 0
+    assert "pip install --no-build-isolation ." in result.stderr
+
+
+def test_benchmark_runs_for_one_operator(capsys):
+    from epc_ops import bench
+
+    bench.main(["--op", "rigid_flow", "--repeats", "1", "--small"])
+    out = capsys.readouterr().out
+    assert "rigid_flow" in out and "monodepth2" in out
