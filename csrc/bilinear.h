@@ -13,103 +13,256 @@
 // parallel over (batch, channel-group) planes, each plane filled by one
 // thread in row-major pixel order: no races and a result that does not
 // depend on the thread count.
+//
+// The taps of a row are computed once and reused for every channel. They are
+// kept as structure-of-arrays padded to whole SIMD blocks, so the gathers run
+// a block of pixels at a time (AVX-512 masked gathers where available). A
+// corner outside the image is never read (masked), not multiplied by a zero
+// weight: a NaN or inf elsewhere in the plane must not leak into the result.
 #pragma once
 
 #include "common.h"
 
+#include <algorithm>
 #include <vector>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 namespace epc {
 
+// Values of plane[index[v]] where inside[v] != 0, else 0, for one SIMD block.
+inline Simd<float> masked_gather(const float* plane, const int32_t* index, const int32_t* inside) {
+#if defined(__AVX512F__)
+  const __m512i m = _mm512_loadu_si512(inside);
+  return (Simd<float>)_mm512_mask_i32gather_ps(_mm512_setzero_ps(), _mm512_test_epi32_mask(m, m),
+                                               _mm512_loadu_si512(index), plane, 4);
+#else
+  Simd<float> r;
+  for (int v = 0; v < kSimdWidth<float>; ++v) r[v] = inside[v] ? plane[index[v]] : 0.f;
+  return r;
+#endif
+}
+
+inline Simd<double> masked_gather(const double* plane, const int32_t* index, const int32_t* inside) {
+#if defined(__AVX512F__)
+  const __m512i m = _mm512_cvtepi32_epi64(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(inside)));
+  return (Simd<double>)_mm512_mask_i32gather_pd(
+      _mm512_setzero_pd(), _mm512_test_epi64_mask(m, m),
+      _mm256_loadu_si256(reinterpret_cast<const __m256i*>(index)), plane, 8);
+#else
+  Simd<double> r;
+  for (int v = 0; v < kSimdWidth<double>; ++v) r[v] = inside[v] ? plane[index[v]] : 0.0;
+  return r;
+#endif
+}
+
+// True if none of p[0..n) is NaN or inf (0 * x is NaN exactly for those).
 template <typename T>
-struct BilinearTap {
-  int64_t offset[4];  // in-plane offsets of corners (y0,x0) (y0,x1) (y1,x0) (y1,x1)
-  T weight[4];        // bilinear weights
-  bool inside[4];     // corner lies in the image; outside corners are skipped
-  T fx, fy;           // fractional position between the corners
-  bool moves_x, moves_y;  // the sample point follows the flow (not clamped, not dropped)
+inline bool all_finite(const T* p, int64_t n) {
+  Simd<T> probe = {};
+  for (int64_t j = 0; j < n; j += kSimdWidth<T>) probe += load_partial(p + j, n - j) * T(0);
+  for (int64_t l = 0; l < kSimdWidth<T>; ++l)
+    if (probe[l] != 0) return false;
+  return true;
+}
+
+// plane[index[j]] += weight[j] * value[j] for j < n, in order. With AVX-512 a
+// block of pixels whose indices strictly increase (so no two lanes hit one
+// pixel: the usual case for smooth flows) is one gather, FMA and scatter;
+// other blocks run lane by lane. Both paths compute each sum the same way.
+// index must be readable one block past n (RowTaps pads it).
+template <typename T>
+inline void scatter_add_row(T* plane, const int32_t* index, const T* weight, const T* value,
+                            int64_t n) {
+  int64_t j = 0;
+#if defined(__AVX512F__)
+  constexpr int64_t N = kSimdWidth<T>;
+  for (; j + N <= n; j += N) {
+    bool distinct;
+    if constexpr (sizeof(T) == 4) {
+      const __m512i idx = _mm512_loadu_si512(index + j);
+      distinct = (_mm512_cmpgt_epi32_mask(_mm512_loadu_si512(index + j + 1), idx) & 0x7FFF) == 0x7FFF;
+      if (distinct) {
+        const __m512 sum = _mm512_fmadd_ps(_mm512_loadu_ps(weight + j), _mm512_loadu_ps(value + j),
+                                           _mm512_i32gather_ps(idx, plane, 4));
+        _mm512_i32scatter_ps(plane, idx, sum, 4);
+      }
+    } else {
+      const __m256i idx = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(index + j));
+      const __m256i next = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(index + j + 1));
+      distinct = (_mm512_cmpgt_epi64_mask(_mm512_cvtepi32_epi64(next), _mm512_cvtepi32_epi64(idx)) &
+                  0x7F) == 0x7F;
+      if (distinct) {
+        const __m512d sum = _mm512_fmadd_pd(_mm512_loadu_pd(weight + j), _mm512_loadu_pd(value + j),
+                                            _mm512_i32gather_pd(idx, plane, 8));
+        _mm512_i32scatter_pd(plane, idx, sum, 8);
+      }
+    }
+    if (!distinct)
+      for (int64_t l = j; l < j + N; ++l) plane[index[l]] = std::fma(weight[l], value[l], plane[index[l]]);
+  }
+#endif
+  for (; j < n; ++j) plane[index[j]] = std::fma(weight[j], value[j], plane[index[j]]);
+}
+
+// Integer lanes alongside Simd<T>: Int holds 32-bit indices (16 lanes for
+// float, 8 for double), Mask is what comparing two Simd<T> gives.
+template <typename T>
+struct Lanes;
+template <>
+struct Lanes<float> {
+  typedef int32_t Int __attribute__((vector_size(64)));
+  typedef int32_t Mask __attribute__((vector_size(64)));
+};
+template <>
+struct Lanes<double> {
+  typedef int32_t Int __attribute__((vector_size(32)));
+  typedef int64_t Mask __attribute__((vector_size(64)));
 };
 
-// Tap for the sample point (x, y) in a H x W plane. Non-finite points, and
-// points whose every corner is outside (which also keeps the integer
-// conversion in range for huge flows), get a tap with no corner at all.
-// border: coordinates are clamped to the image first; as in grid_sample the
-// image border counts as clamped, so the gradient there is zero.
-template <typename T>
-inline BilinearTap<T> make_tap(T x, T y, int64_t H, int64_t W, bool border) {
-  BilinearTap<T> t{};
-  if (!std::isfinite(x) || !std::isfinite(y)) return t;
-  t.moves_x = t.moves_y = true;
-  if (border) {
-    const T xmax = static_cast<T>(W - 1), ymax = static_cast<T>(H - 1);
-    if (x <= 0) { x = 0; t.moves_x = false; }
-    else if (x >= xmax) { x = xmax; t.moves_x = false; }
-    if (y <= 0) { y = 0; t.moves_y = false; }
-    else if (y >= ymax) { y = ymax; t.moves_y = false; }
-  }
-  if (x < -1 || x > static_cast<T>(W) || y < -1 || y > static_cast<T>(H)) {
-    t.moves_x = t.moves_y = false;
-    return t;
-  }
-  const T x0f = std::floor(x), y0f = std::floor(y);
-  const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
-  t.fx = x - x0f;
-  t.fy = y - y0f;
-  const bool in_x0 = x0 >= 0 && x0 < W, in_x1 = x0 + 1 >= 0 && x0 + 1 < W;
-  const bool in_y0 = y0 >= 0 && y0 < H, in_y1 = y0 + 1 >= 0 && y0 + 1 < H;
-  const bool in[4] = {in_y0 && in_x0, in_y0 && in_x1, in_y1 && in_x0, in_y1 && in_x1};
-  const int64_t off[4] = {y0 * W + x0, y0 * W + x0 + 1, (y0 + 1) * W + x0,
-                          (y0 + 1) * W + x0 + 1};
-  const T w[4] = {(1 - t.fx) * (1 - t.fy), t.fx * (1 - t.fy), (1 - t.fx) * t.fy,
-                  t.fx * t.fy};
-  for (int k = 0; k < 4; ++k) {
-    t.inside[k] = in[k];
-    t.offset[k] = in[k] ? off[k] : 0;
-    t.weight[k] = w[k];
-  }
-  return t;
+template <typename Vec>
+inline void store_lanes(int32_t* p, const Vec& v) {
+  std::memcpy(p, &v, sizeof(v));
 }
 
-// Taps of row i of batch item b; valid_row (optional) gets 1 where the sample
-// point is finite and inside [0, W-1] x [0, H-1] before any clamping.
-template <typename T>
-inline void fill_row_taps(BilinearTap<T>* taps, T* valid_row, const T* flow_b,
-                          int64_t i, int64_t H, int64_t W, bool border) {
-  const T* u = flow_b + i * W;
-  const T* v = flow_b + H * W + i * W;
-  const T xmax = static_cast<T>(W - 1), ymax = static_cast<T>(H - 1);
-  for (int64_t j = 0; j < W; ++j) {
-    const T x = static_cast<T>(j) + u[j], y = static_cast<T>(i) + v[j];
-    taps[j] = make_tap(x, y, H, W, border);
-    if (valid_row) valid_row[j] = (x >= 0 && x <= xmax && y >= 0 && y <= ymax) ? 1 : 0;
-  }
+// Each lane clamped to [0, hi].
+template <typename Vec>
+inline Vec clamp_lanes(const Vec& a, int32_t hi) {
+  const Vec zero = {};
+  const Vec top = zero + hi;
+  return a < zero ? zero : (a > top ? top : a);
 }
 
+// floor of lanes in [-2, 2^31): truncation of x + 2 (>= 0), then one down
+// where x + 2 was rounded up to the next integer (x = -1e-30 gives 2.0f).
 template <typename T>
-inline T corner(const BilinearTap<T>& t, const T* plane, int k) {
-  return t.inside[k] ? plane[t.offset[k]] : T(0);
+inline typename Lanes<T>::Int floor_lanes(const Simd<T>& x) {
+  using I = typename Lanes<T>::Int;
+  I f = __builtin_convertvector(x + 2, I) - 2;
+  const auto too_high = __builtin_convertvector(__builtin_convertvector(f, Simd<T>) > x, I);
+  return f + too_high;  // mask lanes are -1
+}
+
+// The bilinear taps of the sample points p + flow(p) along one image row.
+// Corners k = 0..3 are (y0,x0), (y0,x1), (y1,x0), (y1,x1).
+template <typename T>
+struct RowTaps {
+  int64_t W, Wv;                 // row width, padded to whole SIMD blocks
+  std::vector<int32_t> index[4];  // in-plane offset, clamped into the plane
+  std::vector<int32_t> inside[4]; // -1 if the corner lies in the image, else 0
+  std::vector<T> weight[4];       // bilinear weight, 0 for a corner outside the image
+  std::vector<T> fx, fy;          // fractional position between the corners
+  std::vector<int32_t> moves_x, moves_y;  // -1 where the sample point follows the flow (not clamped/dropped)
+  std::vector<T> valid;           // sample point inside [0,W-1] x [0,H-1]
+
+  explicit RowTaps(int64_t width)
+      : W(width), Wv((width + kSimdWidth<T> - 1) / kSimdWidth<T> * kSimdWidth<T>),
+        fx(Wv), fy(Wv), moves_x(Wv), moves_y(Wv), valid(Wv) {
+    for (int k = 0; k < 4; ++k) {
+      index[k].assign(Wv + kSimdWidth<T>, 0);  // one block more: scatter_add_row reads ahead
+      inside[k].assign(Wv, 0);  // padding lanes stay outside forever
+      weight[k].assign(Wv, T(0));
+    }
+  }
+
+  // Row i of batch item b (flow_b = flow + b * 2 * H * W). Non-finite points,
+  // and points whose every corner is outside (which keeps the integer
+  // conversion in range for huge flows), get no corner at all. border: the
+  // coordinates are clamped to the image first; as in grid_sample the border
+  // itself counts as clamped, so the flow gradient there is zero. valid_row
+  // (optional) gets 1 where the point is finite and inside [0,W-1] x [0,H-1].
+  void fill(const T* flow_b, int64_t i, int64_t H, bool border, T* valid_row) {
+    if (border) fill_impl<true>(flow_b, i, H);
+    else fill_impl<false>(flow_b, i, H);
+    if (valid_row) std::copy(valid.begin(), valid.begin() + W, valid_row);
+  }
+
+ private:
+  // One SIMD block of pixels at a time, branch-free: comparisons give lane
+  // masks, `mask ? a : b` selects per lane. The arrays are padded to whole
+  // blocks; lanes past the row end fall outside the image (inside = 0).
+  template <bool kBorder>
+  void fill_impl(const T* flow_b, int64_t i, int64_t H) {
+    using I = typename Lanes<T>::Int;
+    constexpr int64_t N = kSimdWidth<T>;
+    const T* u = flow_b + i * W;
+    const T* v = flow_b + H * W + i * W;
+    const int32_t w32 = static_cast<int32_t>(W), h32 = static_cast<int32_t>(H);
+    const Simd<T> zero = {}, one = zero + 1, minus2 = zero - 2;
+    const Simd<T> xmax = zero + static_cast<T>(W - 1), ymax = zero + static_cast<T>(H - 1);
+    Simd<T> iota;
+    for (int64_t l = 0; l < N; ++l) iota[l] = static_cast<T>(l);
+    for (int64_t jb = 0; jb < W; jb += N) {
+      Simd<T> x = iota + static_cast<T>(jb) + load_partial(u + jb, W - jb);
+      Simd<T> y = static_cast<T>(i) + load_partial(v + jb, W - jb);
+      store(valid.data() + jb, ((x >= 0) & (x <= xmax) & (y >= 0) & (y <= ymax)) ? one : zero);
+      const auto finite = (x - x == 0) & (y - y == 0);  // false for NaN and +-inf
+      auto mx = finite, my = finite;
+      if constexpr (kBorder) {
+        mx &= (x > 0) & (x < xmax);
+        my &= (y > 0) & (y < ymax);
+        x = x < zero ? zero : (x > xmax ? xmax : x);
+        y = y < zero ? zero : (y > ymax ? ymax : y);
+      }
+      const auto active = finite & (x >= -1) & (x <= xmax + 1) & (y >= -1) & (y <= ymax + 1);
+      x = active ? x : minus2;  // every corner outside
+      y = active ? y : minus2;
+      const I x0 = floor_lanes<T>(x), y0 = floor_lanes<T>(y);
+      const Simd<T> ax = x - __builtin_convertvector(x0, Simd<T>);
+      const Simd<T> ay = y - __builtin_convertvector(y0, Simd<T>);
+      store(fx.data() + jb, ax);
+      store(fy.data() + jb, ay);
+      store_lanes(moves_x.data() + jb, __builtin_convertvector(mx & active, I));
+      store_lanes(moves_y.data() + jb, __builtin_convertvector(my & active, I));
+      const I x1 = x0 + 1, y1 = y0 + 1;
+      const I inx0 = (x0 >= 0) & (x0 < w32), inx1 = (x1 >= 0) & (x1 < w32);
+      const I iny0 = (y0 >= 0) & (y0 < h32), iny1 = (y1 >= 0) & (y1 < h32);
+      const I sx0 = clamp_lanes(x0, w32 - 1), sx1 = clamp_lanes(x1, w32 - 1);
+      const I sy0 = clamp_lanes(y0, h32 - 1) * w32, sy1 = clamp_lanes(y1, h32 - 1) * w32;
+      const I in[4] = {iny0 & inx0, iny0 & inx1, iny1 & inx0, iny1 & inx1};
+      const I offset[4] = {sy0 + sx0, sy0 + sx1, sy1 + sx0, sy1 + sx1};
+      const Simd<T> w[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
+      for (int k = 0; k < 4; ++k) {
+        store_lanes(index[k].data() + jb, offset[k]);
+        store_lanes(inside[k].data() + jb, in[k]);
+        store(weight[k].data() + jb, __builtin_convertvector(in[k], typename Lanes<T>::Mask) ? w[k] : zero);
+      }
+    }
+  }
+
+ public:
+  Simd<T> corner(const T* plane, int k, int64_t jb) const {
+    return masked_gather(plane, index[k].data() + jb, inside[k].data() + jb);
+  }
+};
+
+// Offsets into a plane must fit the 32-bit indices of the gathers.
+inline void check_plane_size(int64_t H, int64_t W, const char* op) {
+  TORCH_CHECK(H * W <= INT32_MAX, op, ": images of more than 2^31 pixels are not supported, got ",
+              H, " x ", W);
 }
 
 // out (B,C,H,W): out[b,c,p] = bilinear sample of src[b,c] at p + flow[b,:,p].
 // valid (B,1,H,W) or nullptr.
 template <typename T>
-void gather_planes(const T* src, const T* flow, T* out, T* valid, int64_t B,
-                   int64_t C, int64_t H, int64_t W, bool border) {
+void gather_planes(const T* src, const T* flow, T* out, T* valid, int64_t B, int64_t C, int64_t H,
+                   int64_t W, bool border) {
+  constexpr int64_t VB = kSimdWidth<T>;
   const int64_t HW = H * W;
-  parallel_rows(B * H, (C + 1) * W, [&](int64_t begin, int64_t end) {
-    std::vector<BilinearTap<T>> taps(W);
+  parallel_rows(B * H, (C + 4) * W, [&](int64_t begin, int64_t end) {
+    RowTaps<T> taps(W);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / H, i = r % H;
-      fill_row_taps(taps.data(), valid ? valid + b * HW + i * W : nullptr,
-                    flow + b * 2 * HW, i, H, W, border);
+      taps.fill(flow + b * 2 * HW, i, H, border, valid ? valid + b * HW + i * W : nullptr);
       for (int64_t c = 0; c < C; ++c) {
         const T* plane = src + (b * C + c) * HW;
         T* dst = out + (b * C + c) * HW + i * W;
-        for (int64_t j = 0; j < W; ++j) {
-          const BilinearTap<T>& t = taps[j];
-          T acc = 0;
-          for (int k = 0; k < 4; ++k) acc += t.weight[k] * corner(t, plane, k);
-          dst[j] = acc;
+        for (int64_t jb = 0; jb < W; jb += VB) {
+          Simd<T> acc = load(taps.weight[0].data() + jb) * taps.corner(plane, 0, jb);
+          for (int k = 1; k < 4; ++k) acc += load(taps.weight[k].data() + jb) * taps.corner(plane, k, jb);
+          store_partial(dst + jb, acc, W - jb);
         }
       }
     }
@@ -119,31 +272,37 @@ void gather_planes(const T* src, const T* flow, T* out, T* valid, int64_t B,
 // out (B,C,H,W), zero-initialised by the caller: out[b,c,corners of
 // p + flow[b,:,p]] += weight * values[b,c,p].
 template <typename T>
-void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C,
-                    int64_t H, int64_t W, bool border) {
+void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C, int64_t H,
+                    int64_t W, bool border) {
   const int64_t HW = H * W;
   if (C == 0) return;
   // Enough (b, channel-group) tasks to keep every thread busy; any grouping
   // gives the same bits, since a plane is always filled in pixel order.
-  const int64_t groups = std::min<int64_t>(
-      C, std::max<int64_t>(1, (2 * at::get_num_threads() + B - 1) / B));
+  const int64_t groups =
+      std::min<int64_t>(C, std::max<int64_t>(1, (2 * at::get_num_threads() + B - 1) / B));
   const int64_t group_size = (C + groups - 1) / groups;
   at::parallel_for(0, B * groups, 1, [&](int64_t begin, int64_t end) {
-    std::vector<BilinearTap<T>> taps(W);
+    RowTaps<T> taps(W);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t b = task / groups, g = task % groups;
       const int64_t c_begin = g * group_size, c_end = std::min(C, c_begin + group_size);
-      if (c_begin >= c_end) continue;
-      for (int64_t i = 0; i < H; ++i) {
-        fill_row_taps(taps.data(), static_cast<T*>(nullptr), flow + b * 2 * HW, i,
-                      H, W, border);
+      for (int64_t i = 0; c_begin < c_end && i < H; ++i) {
+        taps.fill(flow + b * 2 * HW, i, H, border, nullptr);
         for (int64_t c = c_begin; c < c_end; ++c) {
           const T* val = values + (b * C + c) * HW + i * W;
           T* plane = out + (b * C + c) * HW;
-          for (int64_t j = 0; j < W; ++j) {
-            const BilinearTap<T>& t = taps[j];
-            for (int k = 0; k < 4; ++k)
-              if (t.inside[k]) plane[t.offset[k]] += t.weight[k] * val[j];
+          // A corner outside the image has weight 0 and a clamped in-image index:
+          // adding 0 there keeps the loop free of branches. Only a non-finite
+          // value would turn 0 * value into NaN; such rows take the select.
+          const bool finite_row = all_finite(val, W);
+          for (int k = 0; k < 4; ++k) {
+            const int32_t* index = taps.index[k].data();
+            const int32_t* inside = taps.inside[k].data();
+            const T* weight = taps.weight[k].data();
+            if (finite_row)
+              scatter_add_row(plane, index, weight, val, W);
+            else
+              for (int64_t j = 0; j < W; ++j) plane[index[j]] += inside[j] ? weight[j] * val[j] : T(0);
           }
         }
       }
@@ -154,34 +313,35 @@ void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C
 // grad_flow (B,2,H,W) = d/dflow of sum_{c,p} a[b,c,p] * sample(sampled[b,c])(p + flow).
 // Exactly zero wherever the sample point does not follow the flow.
 template <typename T>
-void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow,
-                   int64_t B, int64_t C, int64_t H, int64_t W, bool border) {
+void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow, int64_t B, int64_t C,
+                   int64_t H, int64_t W, bool border) {
+  constexpr int64_t VB = kSimdWidth<T>;
   const int64_t HW = H * W;
-  parallel_rows(B * H, (C + 1) * W, [&](int64_t begin, int64_t end) {
-    std::vector<BilinearTap<T>> taps(W);
-    std::vector<T> gx(W), gy(W);
+  parallel_rows(B * H, (C + 4) * W, [&](int64_t begin, int64_t end) {
+    RowTaps<T> taps(W);
+    std::vector<T> gx(taps.Wv), gy(taps.Wv);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / H, i = r % H;
-      fill_row_taps(taps.data(), static_cast<T*>(nullptr), flow + b * 2 * HW, i, H,
-                    W, border);
+      taps.fill(flow + b * 2 * HW, i, H, border, nullptr);
       std::fill(gx.begin(), gx.end(), T(0));
       std::fill(gy.begin(), gy.end(), T(0));
       for (int64_t c = 0; c < C; ++c) {
         const T* plane = sampled + (b * C + c) * HW;
         const T* arow = a + (b * C + c) * HW + i * W;
-        for (int64_t j = 0; j < W; ++j) {
-          const BilinearTap<T>& t = taps[j];
-          const T v00 = corner(t, plane, 0), v01 = corner(t, plane, 1);
-          const T v10 = corner(t, plane, 2), v11 = corner(t, plane, 3);
-          gx[j] += arow[j] * ((1 - t.fy) * (v01 - v00) + t.fy * (v11 - v10));
-          gy[j] += arow[j] * ((1 - t.fx) * (v10 - v00) + t.fx * (v11 - v01));
+        for (int64_t jb = 0; jb < W; jb += VB) {
+          const Simd<T> v00 = taps.corner(plane, 0, jb), v01 = taps.corner(plane, 1, jb);
+          const Simd<T> v10 = taps.corner(plane, 2, jb), v11 = taps.corner(plane, 3, jb);
+          const Simd<T> ax = load(taps.fx.data() + jb), ay = load(taps.fy.data() + jb);
+          const Simd<T> weight = load_partial(arow + jb, W - jb);
+          store(gx.data() + jb, load(gx.data() + jb) + weight * ((1 - ay) * (v01 - v00) + ay * (v11 - v10)));
+          store(gy.data() + jb, load(gy.data() + jb) + weight * ((1 - ax) * (v10 - v00) + ax * (v11 - v01)));
         }
       }
       T* gu = grad_flow + b * 2 * HW + i * W;
       T* gv = gu + HW;
       for (int64_t j = 0; j < W; ++j) {
-        gu[j] = taps[j].moves_x ? gx[j] : T(0);
-        gv[j] = taps[j].moves_y ? gy[j] : T(0);
+        gu[j] = taps.moves_x[j] ? gx[j] : T(0);
+        gv[j] = taps.moves_y[j] ? gy[j] : T(0);
       }
     }
   });

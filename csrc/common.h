@@ -105,6 +105,21 @@ inline void store(T* p, const Simd<T>& v) {
   std::memcpy(p, &v, sizeof(v));
 }
 
+// First n values of p, zeros after (a block at the end of a row).
+template <typename T>
+inline Simd<T> load_partial(const T* p, int64_t n) {
+  if (n >= kSimdWidth<T>) return load(p);
+  Simd<T> r = {};
+  for (int64_t v = 0; v < n; ++v) r[v] = p[v];
+  return r;
+}
+
+template <typename T>
+inline void store_partial(T* p, const Simd<T>& value, int64_t n) {
+  if (n >= kSimdWidth<T>) return store(p, value);
+  for (int64_t v = 0; v < n; ++v) p[v] = value[v];
+}
+
 // Rows (b, i) of a (B, *, H, W) problem, split over threads. Chunks of at
 // least `grain` rows keep the per-chunk scratch buffers amortised.
 template <typename F>

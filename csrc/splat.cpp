@@ -9,6 +9,7 @@ void check_splat_inputs(const at::Tensor& values, const at::Tensor& flow) {
   check_float_cpu(values, "values");
   check_rank(values, 4, "values", "(B, C, H, W)");
   check_flow_like(flow, values, "values");
+  check_plane_size(values.size(2), values.size(3), "epc.splat");
 }
 
 at::Tensor splat(const at::Tensor& values_in, const at::Tensor& flow_in) {

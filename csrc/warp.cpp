@@ -15,6 +15,7 @@ void check_warp_inputs(const at::Tensor& x, const at::Tensor& flow) {
   check_float_cpu(x, "x");
   check_rank(x, 4, "x", "(B, C, H, W)");
   check_flow_like(flow, x, "x");
+  check_plane_size(x.size(2), x.size(3), "epc.warp");
 }
 
 std::tuple<at::Tensor, at::Tensor> warp(const at::Tensor& x_in, const at::Tensor& flow_in,
