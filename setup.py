@@ -68,12 +68,14 @@ class BuildAndCopyInPlace(BuildExtension):
 
 
 cxx_flags, link_flags = compile_flags()
+# -isystem: Eigen's own headers warn under -Wall; they are not ours to fix.
+cxx_flags = ["-isystem", find_eigen()] + cxx_flags
 setup(
     ext_modules=[
         CppExtension(
             "epc_ops._C",
             sorted(glob.glob("csrc/*.cpp")),
-            include_dirs=[os.path.join(HERE, "csrc"), find_eigen()],
+            include_dirs=[os.path.join(HERE, "csrc")],
             extra_compile_args={"cxx": cxx_flags},
             extra_link_args=link_flags,
         )

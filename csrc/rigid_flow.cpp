@@ -33,6 +33,13 @@ Mat3 load_mat3(const T* p, int64_t row_stride) {
   return m;
 }
 
+template <typename Vec>
+double lane_sum(const Vec& v) {
+  double sum = 0;
+  for (size_t l = 0; l < sizeof(Vec) / sizeof(v[0]); ++l) sum += static_cast<double>(v[l]);
+  return sum;
+}
+
 struct Camera {
   Mat3 K, K_inv, R, M;  // M = K R K^-1
   Vec3 t, k;            // k = K t
@@ -139,40 +146,55 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> rigid_flow_backward(
     const T* gzp = gz.data_ptr<T>();
     T* gdp = need_depth ? grad_depth.data_ptr<T>() : nullptr;
     const T zmin = static_cast<T>(min_depth);
+    // One SIMD block of pixels at a time; the G_M / G_k partial sums stay in
+    // 12 vector accumulators for the row and are reduced to double once.
+    constexpr int64_t N = kSimdWidth<T>;
+    Simd<T> iota;
+    for (int64_t l = 0; l < N; ++l) iota[l] = static_cast<T>(l);
     parallel_rows(B * H, W * 16, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
         const int64_t b = r / H, i = r % H;
-        const Eigen::Matrix<T, 3, 3> M = cams[b].M.template cast<T>();
-        const Eigen::Matrix<T, 3, 1> k = cams[b].k.template cast<T>();
-        const Eigen::Matrix<T, 3, 1> base = M.col(1) * static_cast<T>(i) + M.col(2);
+        const Mat3& M = cams[b].M;
+        const Vec3& k = cams[b].k;
+        const T fi = static_cast<T>(i);
+        // M h(p) is affine in j along the row: base + j * M.col(0).
+        const T base[3] = {static_cast<T>(M(0, 1) * fi + M(0, 2)), static_cast<T>(M(1, 1) * fi + M(1, 2)),
+                           static_cast<T>(M(2, 1) * fi + M(2, 2))};
+        const T col0[3] = {static_cast<T>(M(0, 0)), static_cast<T>(M(1, 0)), static_cast<T>(M(2, 0))};
+        const T kt[3] = {static_cast<T>(k(0)), static_cast<T>(k(1)), static_cast<T>(k(2))};
         const T* drow = dp + b * HW + i * W;
         const T* gu = gfp + b * 2 * HW + i * W;
         const T* gv = gu + HW;
         const T* gzr = gzp + b * HW + i * W;
-        Eigen::Matrix3d G_M = Eigen::Matrix3d::Zero();
-        Eigen::Vector3d G_k = Eigen::Vector3d::Zero();
-        for (int64_t j = 0; j < W; ++j) {
-          const Eigen::Matrix<T, 3, 1> Mh = base + M.col(0) * static_cast<T>(j);
-          const Eigen::Matrix<T, 3, 1> P = drow[j] * Mh + k;
-          const bool clamped = P(2) < zmin;  // clamp passes the gradient at equality, as torch
-          const T zc = clamped ? zmin : P(2);
-          const T gx = gu[j] / zc, gy = gv[j] / zc;
-          const T gzc = gzr[j] - (gx * P(0) + gy * P(1)) / zc;
-          const Eigen::Matrix<T, 3, 1> gP(gx, gy, clamped ? T(0) : gzc);
-          if (gdp) gdp[b * HW + i * W + j] = gP.dot(Mh);
+        Simd<T> G_M[3][3] = {}, G_k[3] = {};
+        for (int64_t jb = 0; jb < W; jb += N) {
+          const int64_t n = W - jb;  // lanes past the row end read zeros and add nothing
+          const Simd<T> j = iota + static_cast<T>(jb);
+          const Simd<T> d = load_partial(drow + jb, n);
+          Simd<T> Mh[3], P[3];
+          for (int a = 0; a < 3; ++a) {
+            Mh[a] = base[a] + col0[a] * j;
+            P[a] = d * Mh[a] + kt[a];
+          }
+          const auto clamped = P[2] < zmin;  // clamp passes the gradient at equality, as torch
+          const Simd<T> zc = clamped ? Simd<T>{} + zmin : P[2];
+          const Simd<T> gx = load_partial(gu + jb, n) / zc, gy = load_partial(gv + jb, n) / zc;
+          const Simd<T> gzc = load_partial(gzr + jb, n) - (gx * P[0] + gy * P[1]) / zc;
+          const Simd<T> gP[3] = {gx, gy, clamped ? Simd<T>{} : gzc};
+          if (gdp) store_partial(gdp + b * HW + i * W + jb, gP[0] * Mh[0] + gP[1] * Mh[1] + gP[2] * Mh[2], n);
           if (need_camera) {
-            const Eigen::Vector3d gPd = gP.template cast<double>();
-            const double d = static_cast<double>(drow[j]);
-            const Eigen::Vector3d Dh(d * static_cast<double>(j), d * static_cast<double>(i), d);
-            G_M.noalias() += gPd * Dh.transpose();
-            G_k += gPd;
+            const Simd<T> Dh[3] = {d * j, d * fi, d};
+            for (int a = 0; a < 3; ++a) {
+              for (int c = 0; c < 3; ++c) G_M[a][c] += gP[a] * Dh[c];
+              G_k[a] += gP[a];
+            }
           }
         }
         if (need_camera) {
           auto& s = row_sums[r];
           for (int a = 0; a < 3; ++a) {
-            for (int c = 0; c < 3; ++c) s[a * 3 + c] = G_M(a, c);
-            s[9 + a] = G_k(a);
+            for (int c = 0; c < 3; ++c) s[a * 3 + c] = lane_sum(G_M[a][c]);
+            s[9 + a] = lane_sum(G_k[a]);
           }
         }
       }
