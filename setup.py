@@ -1,7 +1,6 @@
 """Builds the C++ extension epc_ops._C (see README, "Building").
 
 Environment variables:
-  EPC_SANITIZE=1   build with AddressSanitizer + UndefinedBehaviorSanitizer
   EPC_PORTABLE=1   no -march=native (for a binary that must run on other CPUs)
   EIGEN_INCLUDE_DIR  where Eigen lives, if not /usr/include/eigen3
 """
@@ -42,12 +41,7 @@ def compile_flags():
     flags = ["-O3", "-fopenmp", "-fno-math-errno", "-Wall", "-Wno-psabi"]
     if os.environ.get("EPC_PORTABLE") != "1":
         flags.append("-march=native")
-    link = ["-fopenmp"]
-    if os.environ.get("EPC_SANITIZE") == "1":
-        san = ["-fsanitize=address,undefined", "-fno-sanitize-recover=undefined", "-fno-omit-frame-pointer", "-g"]
-        flags = [f for f in flags if f != "-O3"] + ["-O1"] + san
-        link = link + san
-    return flags, link
+    return flags, ["-fopenmp"]
 
 
 class BuildAndCopyInPlace(BuildExtension):

@@ -95,3 +95,17 @@ def test_integer_shift_is_exact():
     warped, valid = epc_ops.warp(x, flow)
     assert torch.equal(warped[0, 0, 1:, :4], x[0, 0, :-1, 2:])
     assert torch.all(warped[0, 0, 0] == 0) and torch.all(valid[0, 0, :, 4:] == 0)
+
+
+@pytest.mark.parametrize("tiny", [-1e-30, -1e-8, 1e-30])
+def test_tiny_flows_take_the_right_corners(tiny):
+    # j + tiny rounds to j in float32 arithmetic such as j + 2; the floor must still see
+    # the sign of the fraction (regression: a truncation-based floor got it wrong).
+    x = torch.randn(1, 1, 4, 5)
+    flow = torch.full((1, 2, 4, 5), tiny).requires_grad_()
+    flow_ref = flow.detach().clone().requires_grad_()
+    warped = epc_ops.warp(x, flow)[0]
+    expected = epc_ops.reference.warp(x, flow_ref)[0]
+    assert_close(warped, expected)
+    seed = torch.randn_like(warped)
+    assert_close(torch.autograd.grad(warped, flow, seed)[0], torch.autograd.grad(expected, flow_ref, seed)[0])
