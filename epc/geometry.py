@@ -1,0 +1,83 @@
+"""Small geometry helpers: rotations, rigid transforms, back-projection.
+
+Conventions: T_{t->s} maps points of the target camera to the source camera;
+poses are (B, 4, 4); depths (B, 1, H, W) in metres (or the network's unit);
+intrinsics K (B, 3, 3) in pixels of the image they are used with.
+"""
+import torch
+
+
+def euler_to_rotation(angles):
+    """(B, 3) Euler angles (rx, ry, rz) in radians -> (B, 3, 3) rotation R = Rx @ Ry @ Rz (SfMLearner).
+
+    >>> import math, torch
+    >>> R = euler_to_rotation(torch.tensor([[0.0, 0.0, math.pi / 2]]))
+    >>> [round(v, 6) + 0.0 for v in (R[0] @ torch.tensor([1.0, 0.0, 0.0])).tolist()]
+    [0.0, 1.0, 0.0]
+    """
+    rx, ry, rz = angles.unbind(-1)
+    zero, one = torch.zeros_like(rx), torch.ones_like(rx)
+    cx, sx, cy, sy, cz, sz = rx.cos(), rx.sin(), ry.cos(), ry.sin(), rz.cos(), rz.sin()
+    Rx = torch.stack([one, zero, zero, zero, cx, -sx, zero, sx, cx], -1).view(-1, 3, 3)
+    Ry = torch.stack([cy, zero, sy, zero, one, zero, -sy, zero, cy], -1).view(-1, 3, 3)
+    Rz = torch.stack([cz, -sz, zero, sz, cz, zero, zero, zero, one], -1).view(-1, 3, 3)
+    return Rx @ Ry @ Rz
+
+
+def pose_vec_to_mat(pose):
+    """(B, 6) (tx, ty, tz, rx, ry, rz) -> (B, 4, 4) rigid transform [R | t]."""
+    B = pose.shape[0]
+    T = torch.zeros(B, 4, 4, dtype=pose.dtype, device=pose.device)
+    T[:, :3, :3] = euler_to_rotation(pose[:, 3:])
+    T[:, :3, 3] = pose[:, :3]
+    T[:, 3, 3] = 1
+    return T
+
+
+def invert_transform(T):
+    """Inverse of (B, 4, 4) rigid transforms: [R^T | -R^T t]."""
+    R_inv = T[:, :3, :3].transpose(1, 2)
+    out = torch.zeros_like(T)
+    out[:, :3, :3] = R_inv
+    out[:, :3, 3] = -(R_inv @ T[:, :3, 3:]).squeeze(-1)
+    out[:, 3, 3] = 1
+    return out
+
+
+def stereo_transform(baseline, batch, dtype=torch.float32, device=None):
+    """T_{left->right}: a pure x-translation by -baseline (the right camera sits at +baseline)."""
+    T = torch.eye(4, dtype=dtype, device=device).repeat(batch, 1, 1)
+    T[:, 0, 3] = -torch.as_tensor(baseline, dtype=dtype, device=device)
+    return T
+
+
+def scale_intrinsics(K, sx, sy):
+    """K for an image resized by (sx, sy): fx, cx scale with x; fy, cy with y."""
+    K = K.clone()
+    K[..., 0, :] = K[..., 0, :] * sx
+    K[..., 1, :] = K[..., 1, :] * sy
+    return K
+
+
+def pixel_grid(H, W, like):
+    """(1, 3, H, W) homogeneous pixel coordinates h(p) = (j, i, 1)."""
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=like.dtype, device=like.device),
+                            torch.arange(W, dtype=like.dtype, device=like.device), indexing="ij")
+    return torch.stack([xs, ys, torch.ones_like(xs)]).unsqueeze(0)
+
+
+def backproject(depth, K, pixels=None):
+    """phi(p | D) = D(p) K^-1 h(p): (B, 1, H, W) depth -> (B, 3, H, W) camera points.
+
+    pixels: (B or 1, 3, H, W) homogeneous pixel positions (default: the pixel grid).
+    """
+    B, _, H, W = depth.shape
+    if pixels is None:
+        pixels = pixel_grid(H, W, depth)
+    rays = torch.einsum("bij,bjhw->bihw", torch.linalg.inv(K), pixels.expand(B, 3, H, W))
+    return depth * rays
+
+
+def transform_points(T, points):
+    """Applies (B, 4, 4) or (B, 3, 4) transforms to (B, 3, H, W) points."""
+    return torch.einsum("bij,bjhw->bihw", T[:, :3, :3], points) + T[:, :3, 3, None, None]

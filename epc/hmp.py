@@ -1,0 +1,68 @@
+"""The holistic 3D motion parser (HMP) of EPC++: no learnable parameters.
+
+Given the depths of the target and a source frame, the optical flow both ways,
+the intrinsics and the camera motion, it splits every target pixel into rigid
+background, moving object or occluded (method.md, "Geometry"):
+
+    phi(p | D)  = D(p) K^-1 h(p)                         back-projection
+    p_st        = pi(K T phi(p_t | D_t))                 rigid correspondence, epc_ops.rigid_flow
+    p_sf        = p_t + F_{t->s}(p_t)                    flow correspondence
+    V           = clamp(splat(1, F_{s->t}), 0, 1)        visibility, epc_ops.visibility
+    M_b         = T phi(p_t | D_t) - phi(p_t | D_t)      background 3D motion
+    M_d         = V [phi(p_sf | D_s) - T phi(p_t | D_t)] dynamic 3D motion
+    S           = 1 - exp(-alpha_s ||M_d||_2)            soft moving-object mask
+"""
+from dataclasses import dataclass
+
+import torch
+
+import epc_ops
+
+from .geometry import backproject, pixel_grid, transform_points
+
+MOVING_THRESHOLD = 3.0  # ||M_d|| above this marks a pixel as moving (the paper's evaluation)
+
+
+@dataclass
+class ParsedMotion:
+    """HMP outputs for one (target, source) pair at one scale; all (B, *, H, W)."""
+
+    visibility: torch.Tensor         # V (B,1): 1 visible in the source, 0 occluded; no gradient
+    moving_mask: torch.Tensor        # S (B,1) in [0, 1)
+    background_motion: torch.Tensor  # M_b (B,3), scene units
+    dynamic_motion: torch.Tensor     # M_d (B,3)
+    rigid_flow: torch.Tensor         # p_st - p_t (B,2), pixels
+    projected_depth: torch.Tensor    # D^_s(p_st) (B,1)
+    sampled_depth: torch.Tensor      # D_s(p_sf) (B,1), bilinear sample of the source depth (border padding)
+
+    def moving(self, threshold=MOVING_THRESHOLD):
+        """Binary segmentation (B,1): ||M_d|| > threshold."""
+        return (self.dynamic_motion.norm(dim=1, keepdim=True) > threshold).to(self.dynamic_motion.dtype)
+
+
+def parse_motion(depth_t, depth_s, flow_ts, flow_st, K, T_ts, alpha_s):
+    """Runs the HMP for one scale.
+
+    Args:
+        depth_t, depth_s: (B, 1, H, W) depths of the target and the source frame.
+        flow_ts, flow_st: (B, 2, H, W) optical flow target->source and source->target, pixels.
+        K: (B, 3, 3) intrinsics at this scale. T_ts: (B, 4, 4) or (B, 3, 4) T_{t->s}.
+        alpha_s: the moving-mask sharpness (0 in the first stages, so S = 0; then 0.01).
+
+    Returns:
+        :class:`ParsedMotion`. Gradients flow to depths, flows and T everywhere
+        except through V (it is a mask; every peer stops that gradient).
+    """
+    rigid, projected_depth = epc_ops.rigid_flow(depth_t, K, T_ts)
+    visibility = epc_ops.visibility(flow_st)
+    points_t = backproject(depth_t, K)
+    moved_t = transform_points(T_ts, points_t)
+    # Border padding: a match just outside the image takes the nearest depth, not 0.
+    sampled_depth, _ = epc_ops.warp(depth_s, flow_ts, "border")
+    B, _, H, W = depth_t.shape
+    flow_pixels = pixel_grid(H, W, depth_t)[:, :2] + flow_ts
+    h_sf = torch.cat([flow_pixels, torch.ones_like(depth_t)], 1)
+    points_sf = backproject(sampled_depth, K, h_sf)
+    dynamic = visibility * (points_sf - moved_t)
+    moving = 1 - torch.exp(-alpha_s * torch.linalg.vector_norm(dynamic, dim=1, keepdim=True))
+    return ParsedMotion(visibility, moving, moved_t - points_t, dynamic, rigid, projected_depth, sampled_depth)

@@ -1,0 +1,238 @@
+"""The losses of EPC++ (method.md, "Losses"), built on the HMP and epc_ops.
+
+Normalisations the paper leaves open, chosen as the peers do:
+  * every masked sum is divided by the mask's sum (``masked_mean``), so a loss
+    does not shrink when the mask does;
+  * smoothness: disparity is divided by its per-image mean first (scale
+    invariance, as monodepth2 / Wang et al.), flow by 20 (as UnDepthflow);
+    the edge weight uses the image's second-order gradient as the paper's
+    equation writes it (``edge_order=1`` gives UnDepthflow's first-order one);
+    the result is the mean over pixels and channels of both directions;
+  * vector differences (flow, 2 components) are L1 over components;
+  * masks carry no gradient: V is detached by construction and S is detached
+    where it masks a loss, so the depth view synthesis sends nothing into
+    OptFlowNet through its mask.
+Where each consistency term trains (Algorithm 1): L_dc and L_mc train depth and
+motion with the flow held fixed (the flow is detached there); L_fc trains the
+flow with the rigid flow held fixed.
+"""
+from dataclasses import dataclass, fields
+
+import torch
+import torch.nn.functional as F
+
+import epc_ops
+
+from .geometry import invert_transform, scale_intrinsics, stereo_transform
+from .hmp import parse_motion
+
+BETA = 0.85                # weight of the SSIM part of the structural matching cost
+ALPHA_E = 10.0             # edge-aware smoothness sharpness
+SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2
+FLOW_SMOOTHNESS_SCALE = 20.0
+EPS = 1e-7
+
+
+def ssim(x, y):
+    """SSIM map over 3x3 windows (average pooling, reflection padding), clamped to [0, 1]."""
+    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    denominator = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return (numerator / denominator).clamp(0, 1)
+
+
+def structural_cost(image, synthesized, beta=BETA):
+    """s(I, I^) = (1 - beta) |I - I^| + beta (1 - SSIM(I, I^)) / 2, mean over channels: (B, 1, H, W)."""
+    cost = (1 - beta) * (image - synthesized).abs() + beta * (1 - ssim(image, synthesized)) / 2
+    return cost.mean(1, keepdim=True)
+
+
+def masked_mean(value, mask):
+    """sum_p mask(p) value(p) / sum_p mask(p); value (B, 1, H, W), mask (B, 1, H, W)."""
+    return (mask * value).sum() / (mask.sum() + EPS)
+
+
+def view_synthesis_loss(image, synthesized, mask):
+    """L_vs = sum_p V_*(p) s(I(p), I^(p)), normalised by the mask sum."""
+    return masked_mean(structural_cost(image, synthesized), mask)
+
+
+def _second_differences(x):
+    return (x[..., :, 2:] - 2 * x[..., :, 1:-1] + x[..., :, :-2],
+            x[..., 2:, :] - 2 * x[..., 1:-1, :] + x[..., :-2, :])
+
+
+def edge_aware_smoothness(field, image, alpha_e=ALPHA_E, edge_order=2):
+    """L_s = mean_p |nabla^2 O(p)| exp(-alpha_e |nabla^k I(p)|), both directions, k = edge_order."""
+    fx, fy = _second_differences(field)
+    if edge_order == 2:
+        ix, iy = _second_differences(image)
+    else:
+        ix, iy = image[..., :, 1:-1] - image[..., :, :-2], image[..., 1:-1, :] - image[..., :-2, :]
+    wx = torch.exp(-alpha_e * ix.abs().mean(1, keepdim=True))
+    wy = torch.exp(-alpha_e * iy.abs().mean(1, keepdim=True))
+    return (fx.abs() * wx).mean() + (fy.abs() * wy).mean()
+
+
+def disparity_smoothness(disp, image, **kwargs):
+    """Smoothness of disparity divided by its per-image mean (scale invariant)."""
+    return edge_aware_smoothness(disp / (disp.mean((2, 3), keepdim=True) + EPS), image, **kwargs)
+
+
+def flow_smoothness(flow, image, **kwargs):
+    """Smoothness of flow / 20."""
+    return edge_aware_smoothness(flow / FLOW_SMOOTHNESS_SCALE, image, **kwargs)
+
+
+def depth_consistency(parsed, mask):
+    """L_dc = sum_p V (1 - S) |D_s(p_sf) - D^_s(p_st)|, normalised; the flow (hence p_sf) is held fixed
+    by the caller passing a parse made with a detached flow."""
+    return masked_mean((parsed.sampled_depth - parsed.projected_depth).abs(), mask)
+
+
+def flow_difference(flow, rigid_flow):
+    """|p_sf - p_st| = |F_{t->s} - rigid flow|, L1 over the two components: (B, 1, H, W)."""
+    return (flow - rigid_flow).abs().sum(1, keepdim=True)
+
+
+@dataclass
+class LossWeights:
+    """The lambda vector of Algorithm 1 plus the stereo weights."""
+
+    dvs: float = 1.0
+    fvs: float = 0.0
+    ds: float = 1.0
+    fs: float = 0.0
+    dc: float = 0.0
+    mc: float = 0.0
+    fc: float = 0.0
+    cvs: float = 4.0   # stereo view synthesis
+    cs: float = 10.0   # stereo smoothness
+    lr: float = 1.0    # left-right disparity consistency (weight not given in the paper)
+
+    @classmethod
+    def from_vector(cls, lambdas, **stereo):
+        """From the paper's [l_dvs, l_fvs, l_ds, l_fs, l_dc, l_mc, l_fc]."""
+        if len(lambdas) != 7:
+            raise ValueError(f"LossWeights.from_vector: expected 7 lambdas [dvs, fvs, ds, fs, dc, mc, fc], got {list(lambdas)}")
+        return cls(*map(float, lambdas), **stereo)
+
+
+@dataclass
+class LossTerms:
+    """Every term summed over scales (and source frames), before weighting."""
+
+    dvs: torch.Tensor
+    fvs: torch.Tensor
+    ds: torch.Tensor
+    fs: torch.Tensor
+    dc: torch.Tensor
+    mc: torch.Tensor
+    fc: torch.Tensor
+    cvs: torch.Tensor
+    cs: torch.Tensor
+    lr: torch.Tensor
+
+    def as_dict(self):
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _pyramid(image, num_scales):
+    H, W = image.shape[2:]
+    return [image if s == 0 else F.interpolate(image, size=(H >> s, W >> s), mode="area") for s in range(num_scales)]
+
+
+def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_st, poses_ts, K, weights,
+                   alpha_s=0.0, stereo=None):
+    """All loss terms of one batch of snippets, and the weighted total (method.md's full loss).
+
+    Args:
+        target: (B, 3, H, W) I_t. sources: list of (B, 3, H, W) I_s.
+        disp_target: 4 disparities of I_t (finest first, (B, 1 or 2, H/2^l, W/2^l); depth = 1/disp;
+            with 2 channels the second is the stereo partner's).
+        disp_sources: per source, its 4 disparities.
+        flows_ts, flows_st: per source, 4 flows F_{t->s} and F_{s->t} in pixels of each scale.
+        poses_ts: per source, (B, 4, 4) T_{t->s}. K: (B, 3, 3) at full resolution.
+        weights: :class:`LossWeights`. alpha_s: moving-mask sharpness.
+        stereo: optional ``(image_right (B,3,H,W), baseline)``: adds the stereo terms, using the
+            second disparity channel of disp_target as the right image's.
+
+    Returns:
+        (total, LossTerms). The total is
+        sum_l [dvs L_vs(D) + fvs L_vs(F) + 2^l ds L_s(D) + 2^l fs L_s(F) + dc L_dc + mc L_mc + fc L_fc
+               + cvs L_vs(I_c) + cs L_s(I_c) + lr L_lr].
+        Terms whose weight is 0 are not computed (reported as 0).
+    """
+    num_scales = len(disp_target)
+    zero = target.new_zeros(())
+    sums = {f.name: zero for f in fields(LossTerms)}
+    total = zero
+    need = {name: getattr(weights, name) != 0 for name in sums}
+    need_depth = need["dvs"] or need["ds"] or need["dc"] or need["mc"] or need["fc"]
+    targets = _pyramid(target, num_scales)
+    source_pyramids = [_pyramid(s, num_scales) for s in sources]
+    right_pyramid = _pyramid(stereo[0], num_scales) if stereo is not None else None
+    for l in range(num_scales):
+        K_l = scale_intrinsics(K, 1 / 2 ** l, 1 / 2 ** l)
+        I_t = targets[l]
+        terms = {name: zero for name in sums}
+        depth_t = 1 / disp_target[l][:, :1]
+        if need["ds"]:
+            terms["ds"] = 2 ** l * disparity_smoothness(disp_target[l][:, :1], I_t)
+        for s, I_s_pyr in enumerate(source_pyramids):
+            I_s = I_s_pyr[l]
+            F_ts, F_st = flows_ts[s][l], flows_st[s][l]
+            if need["fvs"] or need["fs"]:
+                # Both flow directions are trained: each warps the other frame onto its own.
+                V_t, V_s = epc_ops.visibility(F_st), epc_ops.visibility(F_ts)
+                if need["fvs"]:
+                    terms["fvs"] = terms["fvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, F_ts)[0], V_t) \
+                        + view_synthesis_loss(I_s, epc_ops.warp(I_t, F_st)[0], V_s)
+                if need["fs"]:
+                    terms["fs"] = terms["fs"] + 2 ** l * (flow_smoothness(F_ts, I_t) + flow_smoothness(F_st, I_s))
+            if not need_depth:
+                continue
+            depth_s = 1 / disp_sources[s][l][:, :1]
+            # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.
+            parsed = parse_motion(depth_t, depth_s, F_ts.detach(), F_st.detach(), K_l, poses_ts[s], alpha_s)
+            rigid_mask = parsed.visibility * (1 - parsed.moving_mask.detach())
+            if need["dvs"]:
+                terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, parsed.rigid_flow)[0], rigid_mask)
+            if need["dc"]:
+                terms["dc"] = terms["dc"] + depth_consistency(parsed, rigid_mask)
+            if need["mc"]:
+                terms["mc"] = terms["mc"] + masked_mean(flow_difference(F_ts.detach(), parsed.rigid_flow), rigid_mask)
+            if need["fc"]:
+                terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, parsed.rigid_flow.detach()),
+                                                        1 - parsed.visibility)
+        if stereo is not None:
+            for name, value in stereo_terms(I_t, right_pyramid[l], disp_target[l], K_l, stereo[1]).items():
+                terms[name] = value
+        for name, value in terms.items():
+            sums[name] = sums[name] + value
+            total = total + getattr(weights, name) * value
+    return total, LossTerms(**sums)
+
+
+def stereo_terms(image_left, image_right, disparities, K, baseline):
+    """Stereo losses for the left image and its right partner at one scale.
+
+    disparities: (B, 2, H, W): the left and the right image's disparity (both from the left image).
+    Returns {"cvs": view synthesis of each image from the other through the rigid stereo flow,
+    masked by the visibility of that flow; "cs": smoothness of the right disparity;
+    "lr": |disp_left - disp_right sampled at the left pixels' matches|, masked}.
+    """
+    disp_l, disp_r = disparities[:, :1], disparities[:, 1:2]
+    B = image_left.shape[0]
+    T_lr = stereo_transform(baseline, B, image_left.dtype, image_left.device)
+    flow_lr, _ = epc_ops.rigid_flow(1 / disp_l, K, T_lr)
+    flow_rl, _ = epc_ops.rigid_flow(1 / disp_r, K, invert_transform(T_lr))
+    V_l, V_r = epc_ops.visibility(flow_rl), epc_ops.visibility(flow_lr)
+    cvs = view_synthesis_loss(image_left, epc_ops.warp(image_right, flow_lr)[0], V_l) \
+        + view_synthesis_loss(image_right, epc_ops.warp(image_left, flow_rl)[0], V_r)
+    lr = masked_mean((disp_l - epc_ops.warp(disp_r, flow_lr, "border")[0]).abs(), V_l)
+    return {"cvs": cvs, "cs": disparity_smoothness(disp_r, image_right), "lr": lr}

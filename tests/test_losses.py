@@ -1,0 +1,164 @@
+import pytest
+import torch
+
+import epc_ops
+from epc import losses
+from epc.geometry import pose_vec_to_mat
+from epc.hmp import parse_motion
+from epc.losses import LossWeights, snippet_losses
+from epc.models import DepthNet, MotionNet, OptFlowNet
+from op_specs import camera
+from scenes import plane_scene
+
+
+def textured(B=1, H=16, W=24, dtype=torch.float64):
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=dtype), torch.arange(W, dtype=dtype), indexing="ij")
+    base = torch.stack([torch.sin(xs * 0.7) * torch.cos(ys * 0.5), torch.cos(xs * 0.3 + ys * 0.2), torch.sin(ys * 0.9)])
+    return (0.5 + 0.4 * base).unsqueeze(0).expand(B, 3, H, W).contiguous()
+
+
+def test_ssim_and_structural_cost():
+    x = torch.rand(2, 3, 10, 12, dtype=torch.float64)
+    torch.testing.assert_close(losses.ssim(x, x), torch.ones(2, 3, 10, 12, dtype=torch.float64))
+    assert losses.structural_cost(x, x).abs().max() < 1e-12
+    y = x + 0.1 * torch.randn_like(x)
+    assert losses.structural_cost(x, y).min() > 0
+
+
+def test_view_synthesis_is_zero_for_perfect_synthesis_and_respects_the_mask():
+    image = torch.rand(1, 3, 8, 9, dtype=torch.float64)
+    mask = torch.zeros(1, 1, 8, 9, dtype=torch.float64)
+    mask[..., :, :4] = 1
+    assert losses.view_synthesis_loss(image, image, mask) < 1e-12
+    broken = image.clone()
+    broken[..., :, 6:] = 1 - broken[..., :, 6:]     # wrong only where the mask is 0 (3x3 SSIM reaches column 5)
+    assert losses.view_synthesis_loss(image, broken, mask) < 1e-12
+    assert losses.view_synthesis_loss(image, broken, torch.ones_like(mask)) > 0.05
+
+
+def test_second_order_smoothness_is_zero_for_constant_and_linear_fields():
+    image = torch.rand(1, 3, 12, 14, dtype=torch.float64)
+    ys, xs = torch.meshgrid(torch.arange(12.0, dtype=torch.float64), torch.arange(14.0, dtype=torch.float64), indexing="ij")
+    for field in (torch.full((1, 1, 12, 14), 3.0, dtype=torch.float64), (2 * xs - 3 * ys + 1)[None, None]):
+        assert losses.edge_aware_smoothness(field, image) < 1e-12
+    quadratic = (xs ** 2)[None, None].requires_grad_()
+    value = losses.edge_aware_smoothness(quadratic, image)
+    assert value > 0
+    (grad,) = torch.autograd.grad(value, quadratic)
+    assert grad.abs().sum() > 0
+
+
+def test_smoothness_is_weaker_across_image_edges():
+    bumpy = torch.zeros(1, 1, 10, 10, dtype=torch.float64)
+    bumpy[..., :, 5] = 1.0
+    flat = torch.full((1, 3, 10, 10), 0.5, dtype=torch.float64)
+    edge = flat.clone()
+    edge[..., :, 5] = 1.0
+    assert losses.edge_aware_smoothness(bumpy, edge) < 0.1 * losses.edge_aware_smoothness(bumpy, flat)
+
+
+def test_disparity_smoothness_is_scale_invariant_and_flow_is_divided_by_20():
+    image = torch.rand(1, 3, 9, 11, dtype=torch.float64)
+    disp = torch.rand(1, 1, 9, 11, dtype=torch.float64) + 0.1
+    torch.testing.assert_close(losses.disparity_smoothness(disp, image), losses.disparity_smoothness(5 * disp, image))
+    flow = torch.randn(1, 2, 9, 11, dtype=torch.float64)
+    torch.testing.assert_close(losses.flow_smoothness(flow, image), losses.edge_aware_smoothness(flow / 20, image))
+
+
+def test_consistency_terms_vanish_on_a_consistent_scene_and_not_otherwise():
+    scene = plane_scene(camera_shift=2.0)
+    parsed = parse_motion(scene.depth, scene.depth, scene.flow_ts, scene.flow_st, scene.K, scene.T, alpha_s=0.0)
+    mask = parsed.visibility * (1 - parsed.moving_mask)
+    assert losses.depth_consistency(parsed, mask) < 1e-12
+    assert losses.masked_mean(losses.flow_difference(scene.flow_ts, parsed.rigid_flow), mask) < 1e-12
+    wrong_depth = parse_motion(scene.depth, 1.2 * scene.depth, scene.flow_ts, scene.flow_st, scene.K, scene.T, 0.0)
+    assert losses.depth_consistency(wrong_depth, mask) > 1.0
+    moving = plane_scene(camera_shift=2.0, object_motion=1.0)
+    assert losses.masked_mean(losses.flow_difference(moving.flow_ts, parsed.rigid_flow), mask) > 0.1
+    # Occluded-region consistency looks only where V = 0.
+    occluded = 1 - parsed.visibility
+    assert occluded.sum() > 0
+    flow = scene.flow_ts.clone()
+    flow[..., :, :10] += 5.0   # wrong only where the pixels are visible
+    assert losses.masked_mean(losses.flow_difference(flow, parsed.rigid_flow), occluded) < 1e-12
+
+
+def test_weights_from_the_paper_vector():
+    w = LossWeights.from_vector([1, 0, 1, 0, 0.05, 0.25, 0])
+    assert (w.dvs, w.fvs, w.ds, w.fs, w.dc, w.mc, w.fc, w.cvs, w.cs) == (1, 0, 1, 0, 0.05, 0.25, 0, 4, 10)
+    with pytest.raises(ValueError, match="7 lambdas"):
+        LossWeights.from_vector([1, 0, 1])
+
+
+@pytest.fixture(scope="module")
+def tiny_nets():
+    torch.manual_seed(0)
+    return DepthNet(width=1 / 16), MotionNet(width=1 / 8), OptFlowNet(width=1 / 8)
+
+
+def _run(nets, weights, alpha_s=0.01, stereo=False):
+    depth_net, motion_net, flow_net = nets
+    for net in nets:
+        net.zero_grad(set_to_none=True)
+    torch.manual_seed(1)
+    frames = [torch.rand(1, 3, 32, 48) for _ in range(3)]
+    target, sources = frames[1], [frames[0], frames[2]]
+    disp_t = depth_net(target)
+    disp_s = [depth_net(s) for s in sources]
+    poses = motion_net(torch.cat([target] + sources, 1))
+    T = [pose_vec_to_mat(poses[:, k]) for k in range(2)]
+    both = [flow_net.forward_both(target, s) for s in sources]
+    K = camera(1, 32, 48, torch.float32)
+    total, terms = snippet_losses(target, sources, disp_t, disp_s, [f for f, _ in both], [b for _, b in both],
+                                  T, K, weights, alpha_s=alpha_s)
+    total.backward()
+    return total, terms
+
+
+def _has_grad(net):
+    return any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+
+
+ONLY = {name: LossWeights(**{k: (1.0 if k == name else 0.0) for k in
+                             ["dvs", "fvs", "ds", "fs", "dc", "mc", "fc", "cvs", "cs", "lr"]})
+        for name in ["dvs", "fvs", "ds", "fs", "dc", "mc", "fc"]}
+
+
+@pytest.mark.parametrize("term, depth, motion, flow", [
+    ("dvs", True, True, False),   # no gradient into OptFlowNet through the mask V (1 - S)
+    ("ds", True, False, False),
+    ("fvs", False, False, True),
+    ("fs", False, False, True),
+    ("dc", True, True, False),    # flow held fixed: depth and motion are guided by it
+    ("mc", True, True, False),
+    ("fc", False, False, True),   # rigid flow held fixed: flow is guided by depth
+])
+def test_each_term_trains_exactly_the_networks_it_should(tiny_nets, term, depth, motion, flow):
+    total, terms = _run(tiny_nets, ONLY[term])
+    assert torch.isfinite(total) and getattr(terms, term) > 0
+    assert (_has_grad(tiny_nets[0]), _has_grad(tiny_nets[1]), _has_grad(tiny_nets[2])) == (depth, motion, flow)
+
+
+def test_total_is_the_weighted_multiscale_sum(tiny_nets):
+    weights = LossWeights.from_vector([1, 1, 1, 1, 0.05, 0.25, 0.005])
+    total, terms = _run(tiny_nets, weights)
+    expected = sum(getattr(weights, name) * value for name, value in terms.as_dict().items())
+    torch.testing.assert_close(total, expected)
+    assert terms.cvs == 0 and terms.cs == 0   # no stereo partner given
+
+
+def test_stereo_terms_vanish_for_a_perfect_stereo_pair():
+    # A plane at depth Z: the right image is the left one shifted by the disparity fx * b / Z.
+    K = camera(1, 16, 48, torch.float64)
+    baseline, Z = 0.54, 2.0
+    shift = K[0, 0, 0].item() * baseline / Z
+    left = textured(1, 16, 48 + 8)
+    right = epc_ops.warp(left, torch.stack([torch.full((1, 16, 56), shift, dtype=torch.float64),
+                                             torch.zeros(1, 16, 56, dtype=torch.float64)], 1))[0]
+    left, right = left[..., :48], right[..., :48]
+    disparities = torch.full((1, 2, 16, 48), 1 / Z, dtype=torch.float64)
+    terms = losses.stereo_terms(left, right, disparities, K, baseline)
+    assert terms["lr"] < 1e-9 and terms["cs"] < 1e-9
+    assert terms["cvs"] < 0.02
+    wrong = losses.stereo_terms(left, right, torch.full_like(disparities, 1 / (2 * Z)), K, baseline)
+    assert wrong["cvs"] > 2 * terms["cvs"] + 0.02

@@ -1,0 +1,78 @@
+import pytest
+import torch
+
+import epc_ops
+from epc import models
+from epc.models import DepthNet, MotionNet, OptFlowNet, count_parameters
+
+
+def test_paper_configuration_parameter_counts():
+    depth_motion = count_parameters(DepthNet()) + count_parameters(MotionNet())
+    assert abs(depth_motion - 33.2e6) <= 0.03 * 33.2e6, depth_motion   # the paper's 33.2M
+    flow = count_parameters(OptFlowNet())
+    assert abs(flow - 5.1e6) <= 0.03 * 5.1e6, flow                      # the paper's 5.1M (5,134,324)
+
+
+def test_width_multiplier_shrinks_every_network():
+    for net in (DepthNet, MotionNet, OptFlowNet):
+        assert count_parameters(net(width=0.25)) < count_parameters(net()) / 8
+
+
+def test_depthnet_scales_and_range():
+    net = DepthNet(width=0.125, max_disp=0.3, min_disp=0.0)
+    disps = net(torch.randn(2, 3, 64, 96))
+    assert [tuple(d.shape) for d in disps] == [(2, 1, 64 >> s, 96 >> s) for s in range(4)]
+    for d in disps:
+        assert d.min() >= 0 and d.max() <= 0.3
+
+
+def test_depthnet_stereo_outputs_and_batch_norm():
+    net = DepthNet(width=0.125, batch_norm=True, outputs=2)
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    disps = net(torch.randn(2, 3, 32, 48))
+    assert disps[0].shape == (2, 2, 32, 48) and disps[3].shape == (2, 2, 4, 6)
+
+
+def test_motionnet_outputs_small_poses_per_source():
+    poses = MotionNet(width=0.25)(torch.randn(3, 9, 64, 96))
+    assert poses.shape == (3, 2, 6)
+    with pytest.raises(ValueError, match="9 channels"):
+        MotionNet(width=0.25)(torch.randn(1, 6, 64, 96))
+
+
+def test_optflownet_scales_pixels_and_shared_pyramids():
+    net = OptFlowNet(width=0.25).eval()
+    a, b = torch.rand(1, 3, 64, 128), torch.rand(1, 3, 64, 128)
+    flows = net(a, b)
+    assert [tuple(f.shape) for f in flows] == [(1, 2, 64 >> s, 128 >> s) for s in range(4)]
+    forward, backward = net.forward_both(a, b)
+    for x, y in zip(forward + backward, flows + net(b, a)):
+        torch.testing.assert_close(x, y)
+
+
+def test_optflownet_runs_the_cpp_operators(monkeypatch):
+    calls = {"warp": 0, "cost_volume": 0}
+    for name in calls:
+        original = getattr(epc_ops, name)
+
+        def counted(*args, _original=original, _name=name, **kwargs):
+            calls[_name] += 1
+            return _original(*args, **kwargs)
+
+        monkeypatch.setattr(epc_ops, name, counted)
+    OptFlowNet(width=0.25)(torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64))
+    assert calls == {"warp": 4, "cost_volume": 5}   # levels 6..2; no warp at level 6
+
+
+@pytest.mark.parametrize("net, size", [(DepthNet(width=0.125), (60, 96)), (OptFlowNet(width=0.25), (64, 100)),
+                                       (MotionNet(width=0.25), (4, 96))])
+def test_sizes_not_multiple_of_8_are_refused(net, size):
+    image = torch.rand(1, 9 if isinstance(net, MotionNet) else 3, *size)
+    with pytest.raises(ValueError, match="multiples of 8"):
+        net(image, image) if isinstance(net, OptFlowNet) else net(image)
+
+
+def test_upsample_flow_rescales_vectors():
+    flow = torch.ones(1, 2, 4, 6)
+    up = models.upsample_flow(flow, (8, 24))
+    assert torch.allclose(up[:, 0], torch.full((1, 8, 24), 4.0)) and torch.allclose(up[:, 1], torch.full((1, 8, 24), 2.0))
