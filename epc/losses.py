@@ -154,8 +154,11 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         target: (B, 3, H, W) I_t. sources: list of (B, 3, H, W) I_s.
         disp_target: 4 disparities of I_t (finest first, (B, 1 or 2, H/2^l, W/2^l); depth = 1/disp;
             with 2 channels the second is the stereo partner's).
-        disp_sources: per source, its 4 disparities.
-        flows_ts, flows_st: per source, 4 flows F_{t->s} and F_{s->t} in pixels of each scale.
+        disp_sources: per source, its 4 disparities. (disp_target and disp_sources may be None
+            when no term needs depth.)
+        flows_ts, flows_st: per source, 4 flows F_{t->s} and F_{s->t} in pixels of each scale; None
+            before a flow network exists (stage 1): then V = 1 and S = 0, and the terms that need
+            flow (fvs, fs, dc, mc, fc) must have weight 0.
         poses_ts: per source, (B, 4, 4) T_{t->s}. K: (B, 3, 3) at full resolution.
         weights: :class:`LossWeights`. alpha_s: moving-mask sharpness.
         stereo: optional ``(image_right (B,3,H,W), baseline)``: adds the stereo terms, using the
@@ -167,12 +170,17 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
                + cvs L_vs(I_c) + cs L_s(I_c) + lr L_lr].
         Terms whose weight is 0 are not computed (reported as 0).
     """
-    num_scales = len(disp_target)
+    num_scales = len(disp_target) if disp_target is not None else len(flows_ts[0])
+    needs_flow = [n for n in ("fvs", "fs", "dc", "mc", "fc") if getattr(weights, n) != 0]
+    if flows_ts is None and needs_flow:
+        raise ValueError(f"snippet_losses: the terms {needs_flow} need flows, but flows_ts is None")
     zero = target.new_zeros(())
     sums = {f.name: zero for f in fields(LossTerms)}
     total = zero
     need = {name: getattr(weights, name) != 0 for name in sums}
     need_depth = need["dvs"] or need["ds"] or need["dc"] or need["mc"] or need["fc"]
+    if disp_target is None and (need_depth or stereo is not None):
+        raise ValueError("snippet_losses: the weighted depth terms need disp_target, got None")
     targets = _pyramid(target, num_scales)
     source_pyramids = [_pyramid(s, num_scales) for s in sources]
     right_pyramid = _pyramid(stereo[0], num_scales) if stereo is not None else None
@@ -180,13 +188,13 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         K_l = scale_intrinsics(K, 1 / 2 ** l, 1 / 2 ** l)
         I_t = targets[l]
         terms = {name: zero for name in sums}
-        depth_t = 1 / disp_target[l][:, :1]
+        depth_t = 1 / disp_target[l][:, :1] if disp_target is not None else None
         if need["ds"]:
             terms["ds"] = 2 ** l * disparity_smoothness(disp_target[l][:, :1], I_t)
         for s, I_s_pyr in enumerate(source_pyramids):
             I_s = I_s_pyr[l]
-            F_ts, F_st = flows_ts[s][l], flows_st[s][l]
-            if need["fvs"] or need["fs"]:
+            F_ts, F_st = (flows_ts[s][l], flows_st[s][l]) if flows_ts is not None else (None, None)
+            if F_ts is not None and (need["fvs"] or need["fs"]):
                 # Both flow directions are trained: each warps the other frame onto its own.
                 V_t, V_s = epc_ops.visibility(F_st), epc_ops.visibility(F_ts)
                 if need["fvs"]:
@@ -195,6 +203,12 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
                 if need["fs"]:
                     terms["fs"] = terms["fs"] + 2 ** l * (flow_smoothness(F_ts, I_t) + flow_smoothness(F_st, I_s))
             if not need_depth:
+                continue
+            if F_ts is None:
+                # No flow yet (stage 1): no visibility or moving mask, as the paper's depth-only stage.
+                rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
+                if need["dvs"]:
+                    terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, rigid)[0], torch.ones_like(depth_t))
                 continue
             depth_s = 1 / disp_sources[s][l][:, :1]
             # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.
@@ -209,7 +223,7 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
             if need["fc"]:
                 terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, parsed.rigid_flow.detach()),
                                                         1 - parsed.visibility)
-        if stereo is not None:
+        if stereo is not None and (need["cvs"] or need["cs"] or need["lr"]):
             for name, value in stereo_terms(I_t, right_pyramid[l], disp_target[l], K_l, stereo[1]).items():
                 terms[name] = value
         for name, value in terms.items():

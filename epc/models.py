@@ -186,8 +186,8 @@ class OptFlowNet(nn.Module):
 
     forward(image1, image2) -> list of 4 flows F_{1->2} (B, 2, H/2^s, W/2^s) in
     pixels of that scale, finest first: levels 2..5 upsampled by 4.
-    ``forward_both(image1, image2)`` returns (F_{1->2}, F_{2->1}) sharing the
-    two feature pyramids.
+    ``forward(image1, image2, both_directions=True)`` (or ``forward_both``)
+    returns (F_{1->2}, F_{2->1}) sharing the two feature pyramids.
     """
 
     PYRAMID = [16, 32, 64, 96, 128, 196]
@@ -241,13 +241,15 @@ class OptFlowNet(nn.Module):
         H, W = size
         return [upsample_flow(flows[level], (H >> s, W >> s)) for s, level in enumerate((2, 3, 4, 5))]
 
-    def forward(self, image1, image2):
-        return self.decode(self.features(image1), self.features(image2), image1.shape[2:])
-
-    def forward_both(self, image1, image2):
+    def forward(self, image1, image2, both_directions=False):
         f1, f2 = self.features(image1), self.features(image2)
         size = image1.shape[2:]
-        return self.decode(f1, f2, size), self.decode(f2, f1, size)
+        if both_directions:
+            return self.decode(f1, f2, size), self.decode(f2, f1, size)
+        return self.decode(f1, f2, size)
+
+    def forward_both(self, image1, image2):
+        return self(image1, image2, both_directions=True)
 
 
 def upsample_flow(flow, size):

@@ -1,0 +1,173 @@
+"""Evaluation of trained networks on held-out synthetic sequences, all five
+tasks, with the metrics of :mod:`epc.evaluate` (the same code as the real
+benchmarks) and the trivial baselines beside them.
+
+- depth: KITTI protocol without the Garg crop (the synthetic images have no
+  car bonnet): per-image median scaling, 1e-3 < gt < 80 m (the sky is excluded).
+- flow: EPE of F_{t->t+1} over all, non-occluded and occluded pixels (pooled
+  over pixels, as Sintel).
+- odometry: 5-frame snippet ATE of the chained frame-to-frame poses.
+- segmentation: ||M_d|| > MOVING_THRESHOLD of the HMP (depth median-scaled to
+  metres first, so the threshold is in metres per frame) against the moving
+  objects, scores pooled over pixels.
+"""
+import math
+
+import numpy as np
+import torch
+
+from . import evaluate
+from .geometry import invert_transform, pose_vec_to_mat
+from .hmp import parse_motion
+
+MOVING_THRESHOLD = 0.5   # metres of unexplained 3D motion per frame (synthetic cars move 0.2-1.8 m/frame)
+DEPTH_CAP = 80.0
+
+
+class Networks:
+    """The three networks run for evaluation (eval mode, no gradient)."""
+
+    def __init__(self, depth, motion, flow):
+        self.depth, self.motion, self.flow = depth, motion, flow
+
+    @torch.no_grad()
+    def depth_of(self, images):
+        return 1 / self.depth(images)[0][:, :1]
+
+    @torch.no_grad()
+    def poses_of(self, target, sources):
+        """T_{t->s} (B, 2, 4, 4) for the (previous, next) sources."""
+        vec = self.motion(torch.cat([target, sources[:, 0], sources[:, 1]], 1))
+        return torch.stack([pose_vec_to_mat(vec[:, k]) for k in range(2)], 1)
+
+    @torch.no_grad()
+    def flows_of(self, image1, image2):
+        forward, backward = self.flow.forward_both(image1, image2)
+        return forward[0], backward[0]
+
+
+def _median_scale(pred, gt):
+    mask = (gt > evaluate.MIN_DEPTH) & (gt < DEPTH_CAP)
+    return float(np.median(gt[mask]) / np.median(pred[mask])) if mask.any() else 1.0
+
+
+def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_threshold=MOVING_THRESHOLD):
+    """All metrics of the networks on a SyntheticSnippets dataset. Returns the eval.json layout."""
+    for net in (nets.depth, nets.motion, nets.flow):
+        net.eval()
+    depth_acc = evaluate.MeanAccumulator()
+    flows = _FlowSplits()
+    confusion = evaluate.ConfusionMatrix(2)
+    step_poses = {}   # (sequence, frame) -> T_{frame -> frame+1}
+    n = len(dataset)
+    batches = range(0, n, batch_size)
+    if max_batches is not None:
+        batches = list(batches)[:max_batches]
+    for start in batches:
+        items = [dataset[k] for k in range(start, min(n, start + batch_size))]
+        batch = {key: torch.stack([it[key] for it in items]) for key in items[0]}
+        target, sources = batch["target"], batch["sources"]
+        depth = nets.depth_of(torch.cat([target, sources[:, 1]]))
+        depth_t, depth_next = depth[:len(items)], depth[len(items):]
+        poses = nets.poses_of(target, sources)
+        flow_ts, flow_st = nets.flows_of(target, sources[:, 1])
+        for b, item in enumerate(items):
+            gt = item["depth_gt"][0].numpy()
+            depth_acc.add(evaluate.eval_depth_kitti(gt, depth_t[b, 0].numpy(), median_scaling=True, cap=DEPTH_CAP,
+                                                    garg_crop=False))
+            flows.add(item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(), flow_ts[b].numpy())
+            k, i = int(item["sequence"]), int(item["frame"])
+            step_poses[(k, i)] = poses[b, 1].numpy()                       # T_{i -> i+1}
+            step_poses.setdefault((k, i - 1), invert_transform(poses[b:b + 1, 0])[0].numpy())  # T_{i-1 -> i}
+            # Moving objects: the HMP's unexplained motion, depths scaled to metres.
+            scale = _median_scale(depth_t[b, 0].numpy(), gt)
+            parsed = parse_motion(depth_t[b:b + 1] * scale, depth_next[b:b + 1] * scale, flow_ts[b:b + 1],
+                                  flow_st[b:b + 1], item["K"][None], _metric_pose(poses[b:b + 1, 1], scale), 0.0)
+            confusion.add(item["moving_gt"][0].numpy() > 0.5, parsed.moving(moving_threshold)[0, 0].numpy() > 0.5)
+    return {
+        "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
+        "flow": flows.result(),
+        "odometry": _odometry(dataset, step_poses),
+        "segmentation": _pick(confusion.scores(), ("pixel_acc", "mean_acc", "miou", "fwiou")),
+    }
+
+
+def _metric_pose(T, scale):
+    T = T.clone()
+    T[:, :3, 3] *= scale
+    return T
+
+
+def _pick(d, keys):
+    return {k: float(d[k]) for k in keys}
+
+
+def _odometry(dataset, step_poses):
+    """5-frame ATE over every sequence, chaining the frame-to-frame poses (camera-to-world)."""
+    trajectories = []
+    for k, seq in enumerate(dataset.sequences):
+        chain = [np.eye(4)]
+        for i in range(seq["poses"].shape[0] - 1):
+            if (k, i) not in step_poses:
+                break
+            chain.append(chain[-1] @ np.linalg.inv(step_poses[(k, i)]))
+        trajectories.append(np.stack(chain))
+    return _pooled_ate(dataset, trajectories)
+
+
+def _pooled_ate(dataset, trajectories):
+    """ate_mean / ate_std over the snippets of all sequences (per-sequence results combined)."""
+    means, stds, counts = [], [], []
+    for seq, est in zip(dataset.sequences, trajectories):
+        if est.shape[0] < evaluate.ATE_SNIPPET_LEN:
+            continue
+        r = evaluate.ate_5frame_sequence(seq["poses"].double().numpy()[:est.shape[0]], est)
+        means.append(r["ate_mean"]), stds.append(r["ate_std"]), counts.append(r["n_snippets"])
+    if not counts:
+        return {"ate_mean": float("nan"), "ate_std": float("nan")}
+    m, s, n = np.array(means), np.array(stds), np.array(counts)
+    mean = float((m * n).sum() / n.sum())
+    var = float((n * (s ** 2 + (m - mean) ** 2)).sum() / n.sum())
+    return {"ate_mean": mean, "ate_std": math.sqrt(var)}
+
+
+class _FlowSplits:
+    """EPE pooled over the pixels of all images, for all / non-occluded / occluded pixels."""
+
+    def __init__(self):
+        self.sums = {k: [0.0, 0.0] for k in ("all", "noc", "occ")}
+
+    def add(self, gt, occlusion, pred):
+        occluded = occlusion > 0.5
+        for name, valid in (("all", np.ones_like(occluded)), ("noc", ~occluded), ("occ", occluded)):
+            if valid.any():
+                r = evaluate.flow_errors(gt, valid, pred)
+                self.sums[name][0] += r["epe"] * r["n"]
+                self.sums[name][1] += r["n"]
+
+    def result(self):
+        return {f"epe_{k}": (s / c if c else float("nan")) for k, (s, c) in self.sums.items()}
+
+
+def baselines(train_dataset, test_dataset):
+    """Constant depth (the training median), zero flow, identity pose, all-static mask."""
+    train_depth = torch.cat([s["depth"].flatten() for s in train_dataset.sequences])
+    median = float(train_depth[(train_depth > evaluate.MIN_DEPTH) & (train_depth < DEPTH_CAP)].median())
+    depth_acc = evaluate.MeanAccumulator()
+    flows = _FlowSplits()
+    confusion = evaluate.ConfusionMatrix(2)
+    for n in range(len(test_dataset)):
+        item = test_dataset[n]
+        gt = item["depth_gt"][0].numpy()
+        # No median scaling: the constant is already in metres.
+        depth_acc.add(evaluate.eval_depth_kitti(gt, np.full_like(gt, median), median_scaling=False, cap=DEPTH_CAP,
+                                                garg_crop=False))
+        flows.add(item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(), np.zeros_like(item["flow_gt"].numpy()))
+        confusion.add(item["moving_gt"][0].numpy() > 0.5, np.zeros_like(gt, dtype=bool))
+    identity = [np.repeat(np.eye(4)[None], seq["poses"].shape[0], 0) for seq in test_dataset.sequences]
+    return {
+        "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
+        "flow": flows.result(),
+        "odometry": _pooled_ate(test_dataset, identity),
+        "segmentation": _pick(confusion.scores(), ("pixel_acc", "mean_acc", "miou", "fwiou")),
+    }

@@ -1,0 +1,365 @@
+"""The main job: ``python -m epc.train`` trains DepthNet, MotionNet and
+OptFlowNet with Algorithm 1 of EPC++, then evaluates them.
+
+    python -m epc.train                          # built-in synthetic world, minutes on a CPU
+    python -m epc.train --stereo                 # adds the stereo terms
+    python -m epc.train --preset kitti-mono --data-root /data/kitti_raw --split-file train.txt
+    python -m epc.train --config run.yaml --set data.height=96 --set stages.0.steps=50
+    python -m epc.train --resume runs/default    # continues at the exact stage and step
+    torchrun --nproc_per_node=2 -m epc.train ... # DistributedDataParallel (gloo on CPU)
+
+The run directory (--out, default runs/default) receives config.json,
+checkpoint.pt (written atomically: temporary file, then rename), TensorBoard
+events (every loss term, the learning rate, pictures of the input, depth,
+flow, V and S), eval.json and the per-stage evaluations.
+"""
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from . import config as cfg
+from .data.synthetic import SyntheticSnippets
+from .geometry import pose_vec_to_mat
+from .losses import LossWeights, snippet_losses
+from .models import DepthNet, MotionNet, OptFlowNet
+from .synthetic_eval import Networks, baselines, evaluate_networks
+
+CHECKPOINT = "checkpoint.pt"
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+# ----------------------------------------------------------------------------- set-up
+
+def build_networks(config):
+    m = config.model
+    depth = DepthNet(m.depth_width, m.max_disp, m.min_disp, batch_norm=config.data.stereo,
+                     outputs=2 if config.data.stereo else 1)
+    return {"depth": depth, "motion": MotionNet(m.motion_width), "flow": OptFlowNet(m.flow_width)}
+
+
+def build_datasets(config):
+    d = config.data
+    if d.source == "synthetic":
+        cache = os.path.expanduser(d.cache_dir) if d.cache_dir else None
+        common = dict(frames_per_sequence=d.frames_per_sequence, height=d.height, width=d.width, stereo=d.stereo,
+                      cache_dir=cache)
+        return (SyntheticSnippets("train", d.train_sequences, **common),
+                SyntheticSnippets("test", d.test_sequences, **common))
+    from .data.kitti import KittiRawSnippets   # real data: no held-out synthetic evaluation
+    return KittiRawSnippets(d.root, d.split_file, d.height, d.width, stereo=d.stereo), None
+
+
+def batch_indices(step, batch_size, size, seed, stage_index, rank=0, world=1):
+    """The dataset indices of a step: a deterministic function of (seed, stage, step), so a
+    resumed run sees exactly the batches the killed one would have seen."""
+    out = []
+    for k in range(batch_size):
+        n = (step * world + rank) * batch_size + k
+        epoch, pos = divmod(n, size)
+        g = torch.Generator().manual_seed(seed * 1_000_003 + stage_index * 10_007 + epoch)
+        out.append(int(torch.randperm(size, generator=g)[pos]))
+    return out
+
+
+def collate(dataset, indices):
+    items = [dataset[i] for i in indices]
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+# ----------------------------------------------------------------------------- one step
+
+def forward_losses(nets, batch, stage, config):
+    """Runs the networks a stage needs (the frozen ones without gradient) and the losses."""
+    weights = LossWeights.from_vector(stage.lambdas, cvs=config.stereo_weights[0], cs=config.stereo_weights[1],
+                                      lr=config.stereo_weights[2])
+    train_depth = stage.train == "depth_motion"
+    if not train_depth:   # the stereo terms train depth only
+        weights.cvs = weights.cs = weights.lr = 0.0
+    need_depth = any(getattr(weights, n) for n in ("dvs", "ds", "dc", "mc", "fc"))
+    need_flow = any(getattr(weights, n) for n in ("fvs", "fs", "dc", "mc", "fc"))
+    target, sources = batch["target"], batch["sources"]
+    B = target.shape[0]
+    disp_t = disp_s = poses = flows_ts = flows_st = None
+    # bf16: the networks run under CPU autocast; geometry and losses stay in float32.
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16")
+    if need_depth:
+        with torch.set_grad_enabled(train_depth), autocast:
+            # Each frame's depth once per step: one DepthNet call on the 3B frames.
+            disps = [d.float() for d in nets["depth"](torch.cat([target, sources[:, 0], sources[:, 1]]))]
+            disp_t = [d[:B] for d in disps]
+            disp_s = [[d[B:2 * B] for d in disps], [d[2 * B:] for d in disps]]
+            vec = nets["motion"](torch.cat([target, sources[:, 0], sources[:, 1]], 1))
+            poses = [pose_vec_to_mat(vec[:, k].float()) for k in range(2)]
+    if need_flow:
+        with torch.set_grad_enabled(not train_depth), autocast:
+            # Both directions for both sources in one call, sharing the feature pyramids.
+            forward, backward = nets["flow"](torch.cat([target, target]), torch.cat([sources[:, 0], sources[:, 1]]),
+                                             both_directions=True)
+            forward, backward = [f.float() for f in forward], [f.float() for f in backward]
+            flows_ts = [[f[:B] for f in forward], [f[B:] for f in forward]]
+            flows_st = [[f[:B] for f in backward], [f[B:] for f in backward]]
+    stereo = (batch["target_right"], float(batch["baseline"][0])) if config.data.stereo and train_depth else None
+    return snippet_losses(target, [sources[:, 0], sources[:, 1]], disp_t, disp_s, flows_ts, flows_st, poses,
+                          batch["K"], weights, stage.alpha_s, stereo=stereo)
+
+
+def check_finite(total, terms, stage, step):
+    if torch.isfinite(total):
+        return
+    bad = [name for name, value in terms.as_dict().items() if not torch.isfinite(value)]
+    raise NonFiniteLoss(f"non-finite loss at stage {stage.name!r}, step {step}: term(s) {bad or ['total']} "
+                        f"= {[float(terms.as_dict()[n]) for n in bad]}; the last good checkpoint is kept")
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+def save_checkpoint(path, state):
+    """Atomic: a kill during the write leaves the previous checkpoint intact."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(state, tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, config):
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    saved = cfg.from_dict(state["config"])
+    if cfg.to_dict(saved)["model"] != cfg.to_dict(config)["model"] or saved.data.stereo != config.data.stereo:
+        raise ValueError(f"{path}: checkpoint was written by an incompatible configuration "
+                         f"(model {cfg.to_dict(saved)['model']}, stereo {saved.data.stereo}; "
+                         f"this run: model {cfg.to_dict(config)['model']}, stereo {config.data.stereo})")
+    return state
+
+
+# ----------------------------------------------------------------------------- logging
+
+class Progress:
+    """A one-line progress bar per stage on stderr: step, losses, iterations per second."""
+
+    def __init__(self, stage, total, enabled):
+        self.stage, self.total, self.enabled = stage, total, enabled
+        self.start, self.last = time.perf_counter(), 0.0
+
+    def update(self, step, total_loss, terms, force=False):
+        now = time.perf_counter()
+        if not self.enabled or (now - self.last < 0.5 and not force):
+            return
+        self.last = now
+        done = step / max(self.total, 1)
+        bar = "#" * int(24 * done) + "." * (24 - int(24 * done))
+        rate = step / max(now - self.start, 1e-9)
+        shown = " ".join(f"{k} {float(v):.3f}" for k, v in terms.items() if float(v) != 0)
+        sys.stderr.write(f"\r{self.stage:<18} [{bar}] {step}/{self.total} {rate:5.2f} it/s loss {total_loss:.4f} {shown}   ")
+        if force:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def make_writer(out_dir, enabled):
+    if not enabled:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:   # tensorboard not installed: scalars still go to the progress line
+        print("epc.train: tensorboard is not installed; no TensorBoard events are written", file=sys.stderr)
+        return None
+    return SummaryWriter(os.path.join(out_dir, "tensorboard"))
+
+
+def log_pictures(writer, nets, batch, global_step):
+    """Input, depth, flow (colour-coded), V and S of the first item of a batch."""
+    from .visualize import colorize_depth, flow_to_color
+    from .hmp import parse_motion
+
+    with torch.no_grad():
+        target, source = batch["target"][:1], batch["sources"][:1, 1]
+        disp = nets["depth"](target)[0][:, :1]
+        forward, backward = nets["flow"].forward_both(target, source)
+        vec = nets["motion"](torch.cat([target, batch["sources"][:1, 0], source], 1))
+        parsed = parse_motion(1 / disp, 1 / nets["depth"](source)[0][:, :1], forward[0], backward[0], batch["K"][:1],
+                              pose_vec_to_mat(vec[:, 1]), 0.01)
+    writer.add_image("input", target[0], global_step)
+    writer.add_image("depth", torch.from_numpy(colorize_depth(1 / disp[0, 0].numpy())).permute(2, 0, 1), global_step)
+    writer.add_image("flow", torch.from_numpy(flow_to_color(forward[0][0].permute(1, 2, 0).numpy())).permute(2, 0, 1),
+                     global_step)
+    writer.add_image("visibility", parsed.visibility[0], global_step)
+    writer.add_image("moving_mask", parsed.moving_mask[0].clamp(0, 1), global_step)
+
+
+# ----------------------------------------------------------------------------- the run
+
+def train(config, out_dir, resume=False, progress=True):
+    """Runs every stage of the configuration, resuming from out_dir/checkpoint.pt if asked.
+    Returns the evaluation dict (also written to out_dir/eval.json on rank 0)."""
+    cfg.validate(config)
+    distributed = dist.is_available() and "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1
+    rank, world = 0, 1
+    if distributed:
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        rank, world = dist.get_rank(), dist.get_world_size()
+    writer_rank = rank == 0
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    os.makedirs(out_dir, exist_ok=True)
+    nets = build_networks(config)
+    train_set, test_set = build_datasets(config)
+    ckpt_path = os.path.join(out_dir, CHECKPOINT)
+    stage_index, step, results, optimizer_state = 0, 0, {"stages": {}}, None
+    if resume:
+        if not os.path.exists(ckpt_path):
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        state = load_checkpoint(ckpt_path, config)
+        for name, net in nets.items():
+            net.load_state_dict(state["networks"][name])
+        stage_index, step, results = state["stage_index"], state["step"], state["results"]
+        optimizer_state = state["optimizer"]
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+    if writer_rank:
+        cfg.save(config, os.path.join(out_dir, "config.json"))
+    writer = make_writer(out_dir, writer_rank)
+    def checkpoint(stage_index, step, optimizer):
+        if writer_rank:
+            save_checkpoint(ckpt_path, {
+                "config": cfg.to_dict(config), "stage_index": stage_index, "step": step, "results": results,
+                "networks": {k: v.state_dict() for k, v in nets.items()},
+                "optimizer": optimizer.state_dict() if optimizer is not None else None,
+                "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(),
+            })
+        if distributed:
+            dist.barrier()
+
+    global_offset = sum(s.steps for s in config.stages[:stage_index])
+    while stage_index < len(config.stages):
+        stage = config.stages[stage_index]
+        trainable = ["depth", "motion"] if stage.train == "depth_motion" else ["flow"]
+        for name, net in nets.items():
+            net.train(name in trainable)
+            for p in net.parameters():
+                p.requires_grad_(name in trainable)
+        wrapped = dict(nets)
+        if distributed:   # the networks this stage trains synchronise their gradients
+            from torch.nn.parallel import DistributedDataParallel as DDP
+            wrapped.update({n: DDP(nets[n]) for n in trainable})
+        optimizer = torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=stage.lr,
+                                     betas=(0.9, 0.999))
+        if optimizer_state is not None:
+            optimizer.load_state_dict(optimizer_state)
+            optimizer_state = None
+        bar = Progress(stage.name, stage.steps, progress and writer_rank)
+        while step < stage.steps:
+            batch = collate(train_set, batch_indices(step, config.data.batch_size, len(train_set), config.seed,
+                                                     stage_index, rank, world))
+            total, terms = forward_losses(wrapped, batch, stage, config)
+            check_finite(total, terms, stage, step)
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
+            step += 1
+            term_values = {k: float(v.detach()) for k, v in terms.as_dict().items()}
+            bar.update(step, float(total.detach()), term_values)
+            g = global_offset + step
+            if writer is not None and (step % config.log_every == 0 or step == stage.steps):
+                writer.add_scalar("loss/total", float(total.detach()), g)
+                for k, v in term_values.items():
+                    writer.add_scalar(f"loss/{k}", v, g)
+                writer.add_scalar("lr", stage.lr, g)
+            if writer is not None and step % config.image_every == 0:
+                log_pictures(writer, nets, batch, g)
+            if step % config.checkpoint_every == 0 and step < stage.steps:
+                checkpoint(stage_index, step, optimizer)
+        bar.update(step, float(total.detach()) if stage.steps else 0.0, {}, force=True)
+        if test_set is not None and writer_rank:
+            results["stages"][stage.name] = evaluate_networks(Networks(nets["depth"], nets["motion"], nets["flow"]),
+                                                              test_set, config.data.batch_size, config.eval_batches)
+        global_offset += stage.steps
+        stage_index, step = stage_index + 1, 0
+        checkpoint(stage_index, 0, None)
+    if writer is not None:
+        writer.close()
+    if test_set is None or not writer_rank:
+        return results
+    final = dict(results["stages"][config.stages[-1].name])
+    final["baselines"] = baselines(train_set, test_set)
+    final["stages"] = results["stages"]
+    with open(os.path.join(out_dir, "eval.json"), "w") as f:
+        json.dump(final, f, indent=2)
+    print_table(final)
+    return final
+
+
+def print_table(result):
+    rows = [("depth", "abs_rel"), ("depth", "sq_rel"), ("depth", "rmse"), ("depth", "rmse_log"), ("depth", "a1"),
+            ("depth", "a2"), ("depth", "a3"), ("flow", "epe_all"), ("flow", "epe_noc"), ("flow", "epe_occ"),
+            ("odometry", "ate_mean"), ("odometry", "ate_std"), ("segmentation", "pixel_acc"),
+            ("segmentation", "mean_acc"), ("segmentation", "miou"), ("segmentation", "fwiou")]
+    stages = list(result["stages"])
+    shown = [s for s in stages if s.startswith("2_") or s.startswith("3b_")]
+    header = f"{'task':<13}{'metric':<10}{'EPC++':>9}{'baseline':>10}" + "".join(f"{s[:14]:>16}" for s in shown)
+    print("\nHeld-out synthetic evaluation (baselines: train-median depth, zero flow, identity pose, all static)")
+    print(header)
+    print("-" * len(header))
+    for task, metric in rows:
+        cells = "".join(f"{result['stages'][s][task][metric]:>16.4f}" for s in shown)
+        print(f"{task:<13}{metric:<10}{result[task][metric]:>9.4f}{result['baselines'][task][metric]:>10.4f}{cells}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="default", help="default | kitti-mono | kitti-stereo")
+    parser.add_argument("--config", help="YAML or JSON file with (part of) the configuration")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a field, e.g. data.height=96 or stages.0.steps=50 (repeatable)")
+    parser.add_argument("--out", default=None, help="run directory (default runs/<preset>)")
+    parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR at its exact stage and step")
+    parser.add_argument("--stereo", action="store_true", help="train with the stereo partner (stereo terms)")
+    parser.add_argument("--precision", choices=cfg.PRECISIONS, help="fp32 (default) or bf16 (CPU autocast)")
+    parser.add_argument("--data-root", help="KITTI raw root (kitti presets)")
+    parser.add_argument("--split-file", help="KITTI training frame list")
+    parser.add_argument("--steps-scale", type=float, default=1.0, help="multiply every stage's steps (quick runs)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    try:
+        if args.resume:
+            config = cfg.load(os.path.join(args.resume, "config.json"))
+        else:
+            config = cfg.load(args.config) if args.config else cfg.preset(args.preset)
+            if args.stereo:
+                config.data.stereo = True
+            if args.precision:
+                config.precision = args.precision
+            if args.data_root:
+                config.data.root = args.data_root
+            if args.split_file:
+                config.data.split_file = args.split_file
+            for s in config.stages:
+                s.steps = int(math.ceil(s.steps * args.steps_scale))
+            for assignment in args.set:
+                cfg.apply_override(config, assignment)
+        cfg.validate(config)
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
+    out_dir = args.resume or args.out or os.path.join("runs", args.preset)
+    try:
+        train(config, out_dir, resume=bool(args.resume), progress=not args.no_progress)
+    except NonFiniteLoss as error:
+        print(f"epc.train: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""The training job on a tiny configuration: every stage runs, losses are finite and fall,
+a run killed with SIGKILL resumes to the same weights, checkpoints are atomic, bad
+configurations and non-finite losses stop with clear messages, and DDP runs on 2 processes."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from epc import config as cfg
+from epc import train as train_module
+from epc.train import NonFiniteLoss, save_checkpoint, train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def tiny_config(steps=4, **changes):
+    c = cfg.preset("default")
+    c.data = cfg.DataConfig(height=32, width=64, batch_size=2, train_sequences=1, test_sequences=1,
+                            frames_per_sequence=6, cache_dir=None)
+    c.model = cfg.ModelConfig(depth_width=1 / 16, motion_width=1 / 8, flow_width=1 / 8)
+    for s in c.stages:
+        s.steps = steps
+    c.checkpoint_every, c.log_every, c.image_every = 3, 1, 2
+    c.threads = 1
+    for k, v in changes.items():
+        setattr(c, k, v)
+    return c
+
+
+def write_config(path, config):
+    cfg.save(config, str(path))
+    return str(path)
+
+
+def test_every_stage_runs_and_writes_the_evaluation(tmp_path):
+    result = train(tiny_config(steps=2), str(tmp_path), progress=False)
+    saved = json.loads((tmp_path / "eval.json").read_text())
+    for task, keys in {"depth": ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"],
+                       "flow": ["epe_all", "epe_noc", "epe_occ"], "odometry": ["ate_mean", "ate_std"],
+                       "segmentation": ["pixel_acc", "mean_acc", "miou", "fwiou"]}.items():
+        for key in keys:
+            assert key in saved[task] and key in saved["baselines"][task]
+    assert list(saved["stages"]) == [s.name for s in tiny_config().stages]
+    assert result["depth"]["abs_rel"] == saved["depth"]["abs_rel"]
+    assert (tmp_path / "config.json").exists() and (tmp_path / "checkpoint.pt").exists()
+    assert any((tmp_path / "tensorboard").iterdir())
+
+
+def test_losses_are_finite_and_decrease_in_each_stage(monkeypatch, tmp_path):
+    seen = []
+    original = train_module.forward_losses
+
+    def recording(nets, batch, stage, config):
+        total, terms = original(nets, batch, stage, config)
+        seen.append((stage.name, float(total.detach())))
+        return total, terms
+
+    monkeypatch.setattr(train_module, "forward_losses", recording)
+    c = tiny_config(steps=10)
+    c.stages = [c.stages[0], c.stages[1]]
+    for s in c.stages:
+        s.lr = 1e-3
+    train(c, str(tmp_path), progress=False)
+    for name in ("1_depth_motion", "2_flow"):
+        losses = [v for n, v in seen if n == name]
+        assert all(map(lambda v: v == v and abs(v) < float("inf"), losses))
+        assert sum(losses[-3:]) < sum(losses[:3]), (name, losses)
+
+
+def _run_cli(args, **kwargs):
+    env = dict(os.environ, PYTHONPATH=ROOT, OMP_NUM_THREADS="1")
+    return subprocess.Popen([sys.executable, "-m", "epc.train", "--no-progress", *args], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kwargs)
+
+
+def test_sigkill_then_resume_ends_with_the_same_weights(tmp_path):
+    config = tiny_config(steps=6)
+    config.checkpoint_every = 2
+    config.stages = config.stages[:2]
+    path = write_config(tmp_path / "tiny.json", config)
+    reference = _run_cli(["--config", path, "--out", str(tmp_path / "full")])
+    assert reference.wait(timeout=600) == 0, reference.stdout.read().decode()
+    killed = _run_cli(["--config", path, "--out", str(tmp_path / "killed")])
+    checkpoint = tmp_path / "killed" / "checkpoint.pt"
+    deadline = time.time() + 300
+    while time.time() < deadline:   # kill in the middle of stage 2
+        if checkpoint.exists():
+            state = torch.load(checkpoint, weights_only=False)
+            if state["stage_index"] == 1 and state["step"] >= 2:
+                break
+        time.sleep(0.05)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    assert killed.returncode == -signal.SIGKILL
+    resumed = _run_cli(["--resume", str(tmp_path / "killed")])
+    assert resumed.wait(timeout=600) == 0, resumed.stdout.read().decode()
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)["networks"]
+    b = torch.load(checkpoint, weights_only=False)["networks"]
+    for net in a:
+        for key in a[net]:
+            torch.testing.assert_close(a[net][key], b[net][key], rtol=1e-5, atol=1e-6)
+
+
+class Exploding:
+    def __reduce__(self):
+        raise OSError("disk full (simulated kill during the write)")
+
+
+def test_a_failed_checkpoint_write_keeps_the_previous_checkpoint(tmp_path):
+    path = str(tmp_path / "checkpoint.pt")
+    save_checkpoint(path, {"step": 1, "weights": torch.ones(3)})
+    with pytest.raises(OSError):
+        save_checkpoint(path, {"step": 2, "weights": torch.zeros(3), "bad": Exploding()})
+    state = torch.load(path, weights_only=False)
+    assert state["step"] == 1 and torch.equal(state["weights"], torch.ones(3))
+
+
+def test_non_finite_loss_stops_naming_the_term_and_step(monkeypatch, tmp_path):
+    original = train_module.snippet_losses
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        total, terms = original(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 5:
+            terms.ds = terms.ds * float("nan")
+            total = total + terms.ds
+        return total, terms
+
+    monkeypatch.setattr(train_module, "snippet_losses", poisoned)
+    with pytest.raises(NonFiniteLoss, match=r"stage '1_depth_motion', step 4: term\(s\) \['ds'\]"):
+        train(tiny_config(steps=6), str(tmp_path), progress=False)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)   # the last good one
+    assert state["step"] == 3
+    assert all(torch.isfinite(v).all() for v in state["networks"]["depth"].values())
+
+
+def test_incompatible_checkpoint_is_refused(tmp_path):
+    train(tiny_config(steps=1), str(tmp_path), progress=False)
+    other = tiny_config(steps=1)
+    other.model.depth_width = 1 / 8
+    with pytest.raises(ValueError, match="incompatible configuration"):
+        train(other, str(tmp_path), resume=True, progress=False)
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("data.height=60", "multiples of 8"),
+    ("stages.0.lr=-0.001", "learning rate must be > 0"),
+    ("stages.1.train=pose", "train must be one of"),
+    ("precision=fp16", "precision must be one of"),
+    ("data.nonsense=3", "unknown key"),
+])
+def test_bad_configuration_fails_before_any_work(setting, message):
+    c = cfg.preset("default")
+    with pytest.raises(ValueError, match=message):
+        cfg.validate(cfg.apply_override(c, setting))
+
+
+def test_unknown_preset_and_cli_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown preset"):
+        cfg.preset("kitti-mega")
+    proc = _run_cli(["--preset", "kitti-mega", "--out", str(tmp_path)])
+    out = proc.communicate(timeout=120)[0].decode()
+    assert proc.returncode == 2 and "unknown preset" in out
+    assert not any(tmp_path.iterdir())
+
+
+def test_yaml_config_and_overrides(tmp_path):
+    (tmp_path / "run.yaml").write_text("seed: 3\ndata:\n  height: 96\n  width: 320\nprecision: bf16\n")
+    c = cfg.load(str(tmp_path / "run.yaml"))
+    assert (c.seed, c.data.height, c.data.width, c.precision) == (3, 96, 320, "bf16")
+    assert c.stages[0].name == "1_depth_motion"     # unspecified fields keep the defaults
+    cfg.apply_override(c, "stages.2.lambdas=[1,0,1,0,0.1,0.2,0]")
+    assert c.stages[2].lambdas[4] == 0.1
+
+
+def test_kitti_presets_follow_the_paper():
+    mono, stereo = cfg.preset("kitti-mono"), cfg.preset("kitti-stereo")
+    assert (mono.data.height, mono.data.width, mono.data.batch_size) == (256, 832, 4)
+    assert [s.steps for s in mono.stages] == [180_000, 100_000, 10_000, 30_000, 10_000, 30_000]
+    assert [s.lr for s in mono.stages] == [2e-4, 2e-4, 2e-5, 2e-5, 2e-5, 2e-5]
+    assert mono.stages[2].lambdas == [1, 0, 1, 0, 0.05, 0.25, 0] and mono.stages[3].lambdas[6] == 0.005
+    assert stereo.stages[0].steps == 145_000 and stereo.stages[0].lambdas[0] == 2.5 and stereo.stages[3].lambdas[6] == 0.02
+    assert stereo.data.stereo and mono.stages[2].alpha_s == 0.01 and mono.stages[0].alpha_s == 0
+
+
+def test_stereo_and_bf16_steps_are_finite(tmp_path):
+    c = tiny_config(steps=1, precision="bf16")
+    c.data.stereo = True
+    c.stages = c.stages[:3]
+    result = train(c, str(tmp_path), progress=False)
+    assert result["depth"]["abs_rel"] == result["depth"]["abs_rel"]   # not NaN
+
+
+def test_two_process_distributed_training(tmp_path):
+    config = tiny_config(steps=2)
+    config.stages = config.stages[:2]
+    path = write_config(tmp_path / "tiny.json", config)
+    env = dict(os.environ, PYTHONPATH=ROOT, OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+                           "-m", "epc.train", "--no-progress", "--config", path, "--out", str(tmp_path / "ddp")],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert (tmp_path / "ddp" / "eval.json").exists()
