@@ -61,7 +61,9 @@ def algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, rou
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
-    stages: List[StageConfig] = field(default_factory=lambda: algorithm1(700, 600, 150, 150, lr_round=1e-4))
+    # The default run: Algorithm 1 shortened to fit about 12 minutes on 2 CPU cores (lr 1e-4 in the
+    # consistency rounds instead of the paper's 2e-5, which assumes 180K iterations before them).
+    stages: List[StageConfig] = field(default_factory=lambda: algorithm1(600, 400, 70, 70, lr_round=1e-4))
     seed: int = 0
     precision: str = "fp32"
     threads: Optional[int] = None      # torch threads (default: torch's choice)

@@ -5,8 +5,9 @@ file formats, scored by epc.evaluate) and synthetic. Each prints a table and, wi
 JSON holding the metrics, the protocol variant that ran and the numbers of frames / pixels counted.
 Run `python -m epc.eval TASK -h` for the layouts each task expects.
 
-Not available yet: the checkpoint input mode (--checkpoint) and the `synthetic` task need the
-training code (epc.train, issue 6).
+`synthetic --checkpoint RUN_DIR` runs a trained epc.train run on the held-out synthetic worlds of
+its configuration. Not available yet: running a checkpoint on the real benchmarks (--checkpoint
+with the other tasks); export predictions to files and score those.
 """
 import argparse
 import glob
@@ -19,7 +20,8 @@ import numpy as np
 
 from epc import evaluate as ev
 
-NOT_AVAILABLE = "not available yet: needs epc.train (issue 6)"
+NOT_AVAILABLE = ("not available yet for this task: running a checkpoint on real benchmark data; "
+                 "write predictions to files and pass --pred")
 
 
 class EvalInputError(ValueError):
@@ -379,7 +381,24 @@ def run_make3d(args):
 
 
 def run_synthetic(args):
-    raise EvalInputError(f"synthetic: {NOT_AVAILABLE}")
+    """A trained run on the held-out synthetic worlds of its configuration (epc.synthetic_eval)."""
+    if not args.checkpoint:
+        raise EvalInputError("synthetic: --checkpoint RUN_DIR (an epc.train run directory) is required")
+    from epc.synthetic_eval import Networks, baselines, evaluate_networks
+    from epc.train import build_datasets, load_run
+
+    config, nets = load_run(args.checkpoint)
+    if config.data.source != "synthetic":
+        raise EvalInputError(f"synthetic: {args.checkpoint} was trained on {config.data.source!r} data")
+    train_set, test_set = build_datasets(config)
+    result = evaluate_networks(Networks(nets["depth"], nets["motion"], nets["flow"]), test_set, config.data.batch_size)
+    base = baselines(train_set, test_set)
+    metrics = {f"{task}.{k}": v for task, values in result.items() for k, v in values.items()}
+    metrics.update({f"baseline.{task}.{k}": v for task, values in base.items() for k, v in values.items()})
+    return {"task": "synthetic", "benchmark": "held-out synthetic worlds", "metrics": metrics,
+            "counts": {"snippets": float(len(test_set)), "sequences": float(len(test_set.sequences))},
+            "protocol": {"depth": "median scaling, 1e-3 < gt < 80 m, no crop", "flow": "EPE pooled over pixels",
+                         "odometry": "5-frame ATE of chained poses", "segmentation": "||M_d|| > 0.5 m, pooled"}}
 
 
 TASKS = {"depth": run_depth, "flow": run_flow, "odometry": run_odometry, "segmentation": run_segmentation,
@@ -395,7 +414,8 @@ def build_parser():
         s = sub.add_parser(name, help=help_, description=help_)
         s.add_argument("--gt", required=name != "synthetic", help=gt_help)
         s.add_argument("--pred", help=pred_help)
-        s.add_argument("--checkpoint", help=f"evaluate a trained model instead of --pred ({NOT_AVAILABLE})")
+        s.add_argument("--checkpoint", help="synthetic: an epc.train run directory" if name == "synthetic"
+                       else f"evaluate a trained model instead of --pred ({NOT_AVAILABLE})")
         s.add_argument("--out", help="write the result as JSON to this path")
         return s
 
@@ -447,14 +467,14 @@ def build_parser():
     s.add_argument("--pred-full-image", action="store_true",
                    help="predictions cover the full image (default: the 2:1 centre crop)")
 
-    add("synthetic", f"the built-in synthetic world ({NOT_AVAILABLE})", "unused", "unused")
+    add("synthetic", "a trained run (--checkpoint RUN_DIR) on its held-out synthetic worlds", "unused", "unused")
     return p
 
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        if args.checkpoint:
+        if args.checkpoint and args.task != "synthetic":
             raise EvalInputError(f"--checkpoint: {NOT_AVAILABLE}")
         if args.task != "synthetic" and not args.pred:
             raise EvalInputError("--pred is required (the --checkpoint mode is " + NOT_AVAILABLE + ")")

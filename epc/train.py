@@ -142,6 +142,22 @@ def load_checkpoint(path, config):
     return state
 
 
+def load_run(path):
+    """(config, networks) of a trained run: a run directory or its checkpoint file."""
+    ckpt = os.path.join(path, CHECKPOINT) if os.path.isdir(path) else path
+    if not os.path.exists(ckpt):
+        raise FileNotFoundError(f"{ckpt}: no checkpoint (expected a run directory of epc.train or a checkpoint.pt)")
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    config = cfg.from_dict(state["config"])
+    nets = build_networks(config)
+    for name, net in nets.items():
+        try:
+            net.load_state_dict(state["networks"][name])
+        except (KeyError, RuntimeError) as error:
+            raise ValueError(f"{ckpt}: the {name} network does not match the saved configuration ({error})") from None
+    return config, nets
+
+
 # ----------------------------------------------------------------------------- logging
 
 class Progress:

@@ -207,3 +207,14 @@ def test_two_process_distributed_training(tmp_path):
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (tmp_path / "ddp" / "eval.json").exists()
+
+
+def test_eval_cli_scores_a_trained_run(tmp_path, capsys):
+    from epc import eval as eval_cli
+
+    train(tiny_config(steps=1), str(tmp_path / "run"), progress=False)
+    assert eval_cli.main(["synthetic", "--checkpoint", str(tmp_path / "run"), "--out", str(tmp_path / "e.json")]) == 0
+    result = json.loads((tmp_path / "e.json").read_text())
+    saved = json.loads((tmp_path / "run" / "eval.json").read_text())
+    assert result["metrics"]["depth.abs_rel"] == pytest.approx(saved["depth"]["abs_rel"])
+    assert result["metrics"]["baseline.flow.epe_all"] == pytest.approx(saved["baselines"]["flow"]["epe_all"])
