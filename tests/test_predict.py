@@ -1,0 +1,206 @@
+"""python -m epc.predict end to end on a tiny trained checkpoint: real frames of ../shared/data
+(a KITTI pair as a 2-frame sequence, 4 Sintel frames), a single image, a synthetic MJPG video,
+and the error cases (exit code 2, a message naming the problem, no traceback)."""
+import os
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from conftest import SHARED
+from test_train import tiny_config
+
+from epc import predict
+from epc.data import io
+from epc.data.kitti import resize_image
+from epc.geometry import invert_transform, pose_vec_to_mat
+from epc.train import load_run, train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA = os.path.join(SHARED, "data")
+KITTI_PAIR = os.path.join(DATA, "kitti2015_flow_pair")
+SINTEL = os.path.join(DATA, "sintel_alley_1", "clean")
+
+
+def need(path):
+    if not os.path.exists(path):
+        pytest.skip(f"shared data absent: {path}")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    run = tmp_path_factory.mktemp("predict") / "run"
+    train(tiny_config(steps=1), str(run), progress=False)
+    return str(run)
+
+
+def run_main(args):
+    """predict.main in-process; returns the exit code (argparse's SystemExit turned into its code)."""
+    try:
+        return predict.main(["--no-progress", *map(str, args)])
+    except SystemExit as stop:
+        return stop.code
+
+
+def run_cli(args):
+    env = dict(os.environ, PYTHONPATH=ROOT, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "epc.predict", *map(str, args)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def check_outputs(out, n, size):
+    """Every expected file of an n-frame input at input size (H, W); returns the poses."""
+    H, W = size
+    for t in range(n):
+        depth = np.load(out / "depth" / f"{t:06d}.npy")
+        assert depth.shape == (H, W) and depth.dtype == np.float32 and np.isfinite(depth).all() and depth.min() > 0
+        assert cv2.imread(str(out / "depth" / f"{t:06d}.png")).shape == (H, W, 3)
+    pairs = [f"{t:06d}" for t in range(n - 1)]
+    for name in pairs:
+        flow = np.load(out / "flow" / f"{name}.npy")
+        assert flow.shape == (H, W, 2) and flow.dtype == np.float32 and np.isfinite(flow).all()
+        decoded, valid = io.read_kitti_flow_png(str(out / "flow" / f"{name}_kitti.png"))
+        inside = (np.abs(flow) < 511).all(axis=2)
+        assert decoded.shape == (H, W, 2) and valid[inside].all()
+        assert np.abs(decoded - flow)[inside].max() <= 1 / 128 + 1e-5
+        for picture in (f"flow/{name}.png", f"visibility/{name}.png", f"moving/{name}.png",
+                        f"moving/{name}_mask.png"):
+            assert cv2.imread(str(out / picture)).shape == (H, W, 3), picture
+    for folder in ("flow", "visibility", "moving"):   # nothing for the last frame
+        assert not (out / folder / f"{n - 1:06d}.png").exists()
+    rows = np.loadtxt(out / "trajectory.txt", ndmin=2)
+    assert rows.shape == (n, 12) and np.isfinite(rows).all()
+    np.testing.assert_allclose(rows[0], np.eye(4)[:3].ravel(), atol=1e-12)
+    picture = cv2.imread(str(out / "trajectory.png"))
+    assert picture is not None and picture.ndim == 3
+    return io.read_kitti_poses(str(out / "trajectory.txt"))
+
+
+def test_kitti_pair_as_a_two_frame_sequence(checkpoint, tmp_path, capsys):
+    need(KITTI_PAIR)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for name in ("frame1.png", "frame2.png"):
+        shutil.copy(os.path.join(KITTI_PAIR, name), frames / name)
+    (frames / "notes.txt").write_text("not a frame")   # other files are ignored
+    out = tmp_path / "out"
+    assert run_main(["--checkpoint", checkpoint, "--input", frames, "--out", out]) == 0
+    H, W = cv2.imread(str(frames / "frame1.png")).shape[:2]
+    poses = check_outputs(out, 2, (H, W))
+    printed = capsys.readouterr().out
+    assert "2 frame(s)" in printed and "network size 32x64" in printed and str(out) in printed
+    # The ends: frame 0 stands in for its missing previous frame, so P_1 = inv(T_{0->1}), the
+    # "next" pose of MotionNet on the triplet (target 0, previous 0, next 1).
+    config, nets = load_run(checkpoint)
+    x = [torch.from_numpy(resize_image(io.read_image(str(frames / f)), 32, 64).transpose(2, 0, 1).copy())[None]
+         for f in ("frame1.png", "frame2.png")]
+    with torch.no_grad():
+        T = pose_vec_to_mat(nets["motion"].eval()(torch.cat([x[0], x[0], x[1]], 1))[:, 1])
+    np.testing.assert_allclose(poses[1], invert_transform(T)[0].double().numpy(), atol=1e-6)
+
+
+def test_sintel_frames_with_size_and_intrinsics(checkpoint, tmp_path, capsys):
+    need(SINTEL)
+    out = tmp_path / "out"
+    code = run_main(["--checkpoint", os.path.join(checkpoint, "checkpoint.pt"), "--input", SINTEL, "--out", out,
+                     "--size", "64x128", "--intrinsics", "1120,1120,511.5,217.5", "--moving-threshold", "0.001"])
+    assert code == 0
+    n = len([f for f in os.listdir(SINTEL) if f.endswith(".png")])
+    assert n >= 4
+    H, W = cv2.imread(os.path.join(SINTEL, "frame_0001.png")).shape[:2]
+    check_outputs(out, n, (H, W))
+    printed = capsys.readouterr().out
+    assert f"{n} frame(s) of {W}x{H}" in printed and "network size 64x128" in printed
+
+
+def test_single_image_writes_depth_only(checkpoint, tmp_path, capsys):
+    need(KITTI_PAIR)
+    out = tmp_path / "out"
+    image = os.path.join(KITTI_PAIR, "frame1.png")
+    assert run_main(["--checkpoint", checkpoint, "--input", image, "--out", out, "--fov", "90"]) == 0
+    assert sorted(os.listdir(out)) == ["depth"]
+    assert sorted(os.listdir(out / "depth")) == ["000000.npy", "000000.png"]
+    assert np.load(out / "depth" / "000000.npy").shape == cv2.imread(image).shape[:2]
+    assert "depth only" in capsys.readouterr().out
+
+
+def test_synthetic_video(checkpoint, tmp_path, capsys):
+    path = tmp_path / "clip.avi"
+    H, W, n = 60, 100, 5   # not multiples of 8: the network input is resized, the outputs are not
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+    assert writer.isOpened()
+    yy, xx = np.mgrid[0:H, 0:W]
+    for k in range(n):
+        frame = np.stack([(xx * 2 + 6 * k) % 256, (yy * 4) % 256, ((xx + yy + 3 * k) * 3) % 256], 2)
+        writer.write(frame.astype(np.uint8))
+    writer.release()
+    out = tmp_path / "out"
+    assert run_main(["--checkpoint", checkpoint, "--input", path, "--out", out]) == 0
+    check_outputs(out, n, (H, W))
+    assert "(video)" in capsys.readouterr().out
+
+
+def test_cli_errors_exit_2_without_traceback(checkpoint, tmp_path):
+    need(KITTI_PAIR)
+    image = os.path.join(KITTI_PAIR, "frame1.png")
+    missing = tmp_path / "nowhere"
+    result = run_cli(["--checkpoint", missing, "--input", image, "--out", tmp_path / "o1"])
+    assert result.returncode == 2 and "no checkpoint" in result.stderr and str(missing) in result.stderr
+    assert "Traceback" not in result.stderr
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"\x89PNG not really")
+    result = run_cli(["--checkpoint", checkpoint, "--input", broken, "--out", tmp_path / "o2", "--no-progress"])
+    assert result.returncode == 2 and str(broken) in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "o2").exists()   # nothing written for an unreadable input
+
+
+@pytest.mark.parametrize("case", ["bad_size", "bad_size_text", "empty_folder", "missing_input", "not_a_video",
+                                  "garbage_checkpoint", "incompatible_checkpoint", "bad_intrinsics", "mixed_sizes"])
+def test_error_cases(case, checkpoint, tmp_path, capsys):
+    need(KITTI_PAIR)
+    image = os.path.join(KITTI_PAIR, "frame1.png")
+    ckpt, source, extra = checkpoint, image, []
+    if case == "bad_size":
+        extra, expected = ["--size", "30x64"], "multiples of 8"
+    elif case == "bad_size_text":
+        extra, expected = ["--size", "big"], "expected HxW"
+    elif case == "empty_folder":
+        source = tmp_path / "empty"
+        source.mkdir()
+        (source / "readme.txt").write_text("no frames here")
+        expected = "no frames"
+    elif case == "missing_input":
+        source, expected = tmp_path / "missing.mp4", "no such file"
+    elif case == "not_a_video":
+        source = tmp_path / "notes.txt"
+        source.write_text("hello")
+        expected = "cannot be read as an image or opened as a video"
+    elif case == "garbage_checkpoint":
+        ckpt = tmp_path / "checkpoint.pt"
+        ckpt.write_bytes(b"not a checkpoint")
+        expected = "cannot be read as a checkpoint"
+    elif case == "incompatible_checkpoint":
+        state = torch.load(os.path.join(checkpoint, "checkpoint.pt"), map_location="cpu", weights_only=False)
+        state["config"]["model"]["depth_width"] = 0.5
+        ckpt = tmp_path / "other.pt"
+        torch.save(state, ckpt)
+        expected = "does not match"
+    elif case == "bad_intrinsics":
+        extra, expected = ["--intrinsics", "1,2,3"], "fx,fy,cx,cy"
+    elif case == "mixed_sizes":
+        source = tmp_path / "mixed"
+        source.mkdir()
+        shutil.copy(image, source / "a.png")
+        cv2.imwrite(str(source / "b.png"), np.zeros((40, 80, 3), np.uint8))
+        expected = "all frames must have one size"
+    code = run_main(["--checkpoint", ckpt, "--input", source, "--out", tmp_path / "out", *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and expected in err, err
+    if case in ("empty_folder", "missing_input", "not_a_video", "mixed_sizes"):
+        assert str(source) in err
+    if case in ("garbage_checkpoint", "incompatible_checkpoint"):
+        assert str(ckpt) in err
