@@ -6,8 +6,14 @@ JSON holding the metrics, the protocol variant that ran and the numbers of frame
 Run `python -m epc.eval TASK -h` for the layouts each task expects.
 
 `synthetic --checkpoint RUN_DIR` runs a trained epc.train run on the held-out synthetic worlds of
-its configuration. Not available yet: running a checkpoint on the real benchmarks (--checkpoint
-with the other tasks); export predictions to files and score those.
+its configuration. `depth`, `flow` (kitti2015, kitti2012, sintel), `odometry` and `segmentation`
+take --checkpoint RUN_DIR instead of --pred: the networks of the run (eval mode, no gradient) run on
+the benchmark's frames at the run's network size (data.height x data.width, or --size HxW) and the
+predictions are scored by the same code as --pred (epc.inference); "protocol" says so. For depth,
+--gt is the KITTI raw root (frames of --split-file, default the shipped Eigen test list, GT from the
+Velodyne scans); for odometry the KITTI odometry root (sequences/, poses/); for flow and
+segmentation the benchmark folder (KITTI: training/ with image_2/; Sintel: training/).
+Not available yet: --checkpoint with sceneflow, make3d and flow --benchmark middlebury.
 """
 import argparse
 import glob
@@ -20,8 +26,9 @@ import numpy as np
 
 from epc import evaluate as ev
 
-NOT_AVAILABLE = ("not available yet for this task: running a checkpoint on real benchmark data; "
-                 "write predictions to files and pass --pred")
+NOT_AVAILABLE = ("not available yet for this task: running a checkpoint on it (available for depth, flow "
+                 "kitti2015/kitti2012/sintel, odometry, segmentation, synthetic); write predictions to files "
+                 "and pass --pred")
 
 
 class EvalInputError(ValueError):
@@ -107,6 +114,121 @@ def _finish(args, result):
 
 
 # ----------------------------------------------------------------------------------------------------
+# --checkpoint: the networks of a run on the benchmark's frames (epc.inference).
+# ----------------------------------------------------------------------------------------------------
+
+def _networks(args):
+    """epc.inference.Networks of --checkpoint at --size (default the run's data size), loaded once."""
+    if getattr(args, "_nets", None) is None:
+        from epc import inference
+        from epc.predict import parse_size
+
+        size = parse_size(args.size) if args.size else None
+        args._nets = inference.load(args.checkpoint, size, args.device)[1]
+    return args._nets
+
+
+def _by_name(ds, suffix=""):
+    """stem -> the dataset sample named stem[:-len(suffix)]; error naming the stem when absent."""
+    index = {n + suffix: i for i, n in enumerate(ds.names)}
+
+    def get(stem):
+        if stem not in index:
+            raise EvalInputError(f"{stem}: GT file without input frames in the {type(ds).__name__} dataset")
+        return ds[index[stem]]
+    return get
+
+
+def _kitti_flow_samples(args, need_K):
+    """KittiFlow of --gt at the network size (flow needs no intrinsics: identity K without calib)."""
+    from epc.data.kitti import KittiFlow
+
+    calib = any(os.path.isdir(os.path.join(args.gt, d)) for d in ("calib_cam_to_cam", "calib"))
+    nets = _networks(args)
+    return nets, _by_name(KittiFlow(args.gt, *nets.size, K=None if calib or need_K else np.eye(3)), "_10")
+
+
+def _ckpt_flow(args):
+    """stem, GT size -> flow (H, W, 2) of the flow network on (frame t, t+1), upsampled with vector scaling."""
+    if args.benchmark == "sintel":
+        import warnings
+
+        from epc.data.other import Sintel
+
+        nets = _networks(args)
+        root = os.path.normpath(args.gt)
+        with warnings.catch_warnings():  # frames without flow GT are left out; the GT files drive the loop
+            warnings.simplefilter("ignore")
+            ds = Sintel(os.path.dirname(root), *nets.size, pass_name=args.sintel_pass,
+                        split=os.path.basename(root), skip_bad=True)
+        get = _by_name(ds)
+    else:
+        nets, get = _kitti_flow_samples(args, need_K=False)
+    return lambda stem, size: nets.flow_at(get(stem), size)
+
+
+def _ckpt_depth_pairs(args):
+    """(name, gt depth, predicted depth at the network size) on KITTI raw frames (Velodyne GT)."""
+    from epc.data.kitti import KittiRawSnippets, split_path
+
+    nets = _networks(args)
+    split = args.split_file or split_path("eigen", "test_files.txt")
+    ds = KittiRawSnippets(_require(args.gt, "folder"), split, *nets.size, cameras=(2,), edge="repeat",
+                          with_depth_gt=True)
+    if not len(ds):
+        raise EvalInputError(f"{split}: no frame of the split found under {args.gt}")
+    for i, name in enumerate(ds.names):
+        s = ds[i]
+        yield name, s["depth_gt"][0].double().numpy(), nets.depth(s["target"])[0, 0].double().numpy()
+
+
+def _ckpt_trajectory(args, seq):
+    """(gt poses, frame ids, chained MotionNet poses) of one KITTI odometry sequence."""
+    from epc.data.kitti import KittiOdometry
+
+    pose_path = _require(os.path.join(args.gt, "poses", f"{seq}.txt"))
+    nets = _networks(args)
+    ds = KittiOdometry(args.gt, [seq], *nets.size)
+    if not len(ds):
+        raise EvalInputError(f"{args.gt}/sequences/{seq}: fewer than 3 frames")
+    est = nets.trajectory(ds[i] for i in range(len(ds)))
+    first = int(ds[0]["frame_index"]) - 1
+    return _io().read_kitti_poses(pose_path), np.arange(first, first + len(est)), est
+
+
+def _ckpt_moving(args):
+    """stem, GT size -> (moving mask (H, W) bool, depth scale): HMP ||M_d|| > --threshold of frame t
+    against t+1, depth and pose median-scaled to the depth of disp_occ_0 (f * 0.54 m / d) where there."""
+    import cv2
+    import torch
+
+    from epc.hmp import parse_motion
+    from epc.inference import resize_map
+
+    nets, get = _kitti_flow_samples(args, need_K=True)
+
+    def predict(stem, size):
+        s = get(stem)
+        H0, W0 = size
+        depth = nets.depth(torch.stack([s["target"], s["sources"][1]]))
+        fw, bw = nets.flows(s["target"], s["sources"][1])
+        T = nets.poses(s["target"], s["sources"][0], s["sources"][1])[:, 1].float()
+        scale = None
+        if "disp_gt" in s:
+            fx = float(s["K"][0, 0]) * W0 / nets.size[1]
+            gt = ev.disparity_to_depth(s["disp_gt"][0].double().numpy(), fx)
+            valid = s["disp_valid"][0].numpy() & (gt > 0)
+            if valid.any():
+                scale = float(np.median(gt[valid]) / np.median(resize_map(depth[0], (H0, W0))[valid]))
+        k = 1.0 if scale is None else scale
+        T[:, :3, 3] *= k
+        parsed = parse_motion(depth[:1] * k, depth[1:] * k, fw, bw, s["K"][None], T, 0.0)
+        m = parsed.moving(args.threshold)[0, 0].numpy().astype(np.uint8)
+        return cv2.resize(m, (W0, H0), interpolation=cv2.INTER_NEAREST) > 0, scale
+    return predict
+
+
+# ----------------------------------------------------------------------------------------------------
 # Tasks.
 # ----------------------------------------------------------------------------------------------------
 
@@ -146,7 +268,10 @@ def _depth_pairs(gt, pred):
 
 def run_depth(args):
     acc = ev.MeanAccumulator()
-    for _, g, p in _depth_pairs(args.gt, args.pred):
+    if args.checkpoint:
+        args.pred_kind = "depth"
+    pairs = _ckpt_depth_pairs(args) if args.checkpoint else _depth_pairs(args.gt, args.pred)
+    for _, g, p in pairs:
         if args.pred_kind == "disparity":
             p = 1.0 / np.maximum(p, 1e-12)
         acc.add(ev.eval_depth_kitti(g, p, median_scaling=not args.no_median_scaling, cap=args.cap,
@@ -188,13 +313,17 @@ def run_flow_kitti(args):
     have_occ, have_noc = os.path.isdir(occ_dir), os.path.isdir(noc_dir)
     obj_dir = os.path.join(args.gt, "obj_map")
     have_obj = os.path.isdir(obj_dir) and args.benchmark == "kitti2015"
-    _require(args.pred, "folder")
+    if args.checkpoint:
+        predict = _ckpt_flow(args)
+    else:
+        _require(args.pred, "folder")
+        predict = lambda stem, size: _read_flow_any(_pred_flow_path(args.pred, stem))  # noqa: E731
     for name in names:
         stem = os.path.splitext(name)[0]
-        pred = _read_flow_any(_pred_flow_path(args.pred, stem))
         noc = io.read_kitti_flow_png(os.path.join(noc_dir, name)) if have_noc else None
         occ = io.read_kitti_flow_png(os.path.join(occ_dir, name)) if have_occ else None
         gt_flow = occ[0] if occ is not None else noc[0]
+        pred = predict(stem, gt_flow.shape[:2])
         if occ is not None:
             masks = ev.kitti_flow_masks(occ[1], noc[1] if noc is not None else None)
         else:
@@ -215,7 +344,12 @@ def run_flow_flo(args):
     """Sintel (flow/**/*.flo + occlusions/) and Middlebury (**/*.flo, unknown > 1e9)."""
     io = _io()
     _require(args.gt, "folder")
-    _require(args.pred, "folder")
+    if args.checkpoint:
+        predict = _ckpt_flow(args)
+    else:
+        _require(args.pred, "folder")
+        predict = lambda stem, size: _read_flow_any(  # noqa: E731
+            _find(args.pred, stem, (".flo", ".npy", ".png"), "prediction"))
     sintel = args.benchmark == "sintel"
     root = os.path.join(args.gt, "flow") if sintel else args.gt
     rels = _rel_files(_require(root, "folder"), "*.flo")
@@ -225,7 +359,7 @@ def run_flow_flo(args):
     for rel in rels:
         gt = io.read_flo(os.path.join(root, rel))
         stem = os.path.splitext(rel)[0]
-        pred = _read_flow_any(_find(args.pred, stem, (".flo", ".npy", ".png"), "prediction"))
+        pred = predict(stem, gt.shape[:2])
         if sintel:
             occ = io.read_png_mask(_find(os.path.join(args.gt, "occlusions"), stem, (".png",), "occlusion mask"))
             inv = None
@@ -265,16 +399,25 @@ def _read_poses_any(path):
 
 def run_odometry(args):
     _require(args.gt, "folder")
-    _require(args.pred, "folder")
-    seqs = args.seqs or sorted(os.path.splitext(os.path.basename(p))[0]
-                               for p in glob.glob(os.path.join(args.pred, "[0-9][0-9].txt")))
+    if args.checkpoint:
+        where = os.path.join(args.gt, "poses")
+        seqs = args.seqs or sorted(os.path.splitext(os.path.basename(p))[0]
+                                   for p in glob.glob(os.path.join(where, "[0-9][0-9].txt"))
+                                   if os.path.isdir(os.path.join(args.gt, "sequences", os.path.basename(p)[:2])))
+    else:
+        where = _require(args.pred, "folder")
+        seqs = args.seqs or sorted(os.path.splitext(os.path.basename(p))[0]
+                                   for p in glob.glob(os.path.join(args.pred, "[0-9][0-9].txt")))
     if not seqs:
-        raise EvalInputError(f"{args.pred}: no NN.txt pose file found")
+        raise EvalInputError(f"{where}: no NN.txt pose file found")
     align = None if args.align == "none" else args.align
     per_seq, frames = {}, 0
     for s in seqs:
-        _, gt = _read_poses_any(os.path.join(args.gt, f"{s}.txt"))
-        ids, est = _read_poses_any(os.path.join(args.pred, f"{s}.txt"))
+        if args.checkpoint:
+            gt, ids, est = _ckpt_trajectory(args, s)
+        else:
+            _, gt = _read_poses_any(os.path.join(args.gt, f"{s}.txt"))
+            ids, est = _read_poses_any(os.path.join(args.pred, f"{s}.txt"))
         if ids is None and len(est) != len(gt):
             raise EvalInputError(f"{args.pred}/{s}.txt: {len(est)} poses for {len(gt)} GT frames "
                                  "(use 'index + 12 floats' lines for a subset)")
@@ -302,7 +445,10 @@ def run_odometry(args):
 def run_segmentation(args):
     io = _io()
     _require(args.gt, "folder")
-    _require(args.pred, "folder")
+    if args.checkpoint:
+        predict, scales = _ckpt_moving(args), []
+    else:
+        _require(args.pred, "folder")
     root = os.path.join(args.gt, "obj_map") if os.path.isdir(os.path.join(args.gt, "obj_map")) else args.gt
     names = sorted(os.path.basename(f) for f in glob.glob(os.path.join(root, "*.png")))
     if not names:
@@ -311,14 +457,30 @@ def run_segmentation(args):
     for name in names:
         gt = io.read_png_mask(os.path.join(root, name))
         stem = os.path.splitext(name)[0]
-        p = _find(args.pred, stem, (".png", ".npy"), "predicted mask")
-        pred = io.read_png_mask(p) if p.endswith(".png") else _load_npy(p) > args.threshold
+        if args.checkpoint:
+            pred, scale = predict(stem, gt.shape[:2])
+            scales.append(scale)
+        else:
+            p = _find(args.pred, stem, (".png", ".npy"), "predicted mask")
+            pred = io.read_png_mask(p) if p.endswith(".png") else _load_npy(p) > args.threshold
         cm.add(gt, np.asarray(pred).squeeze() > 0)
     r = cm.scores()
     counts = {"images": float(len(names)), "pixels": r.pop("n")}
+    proto = {"classes": "2 (obj_map > 0 = moving)", "aggregation": "confusion matrix pooled over images",
+             "confusion_matrix": cm.matrix.tolist()}
+    if args.checkpoint:
+        known = [k for k in scales if k is not None]
+        proto["moving"] = (f"HMP ||M_d|| > {args.threshold:g} (alpha_s = 0), frame t against t+1, nearest-"
+                           "neighbour resize of the mask to the GT size")
+        proto["depth_scale"] = (f"per image: median of disp_occ_0 depth (f * {ev.KITTI_BASELINE} m / d) over the "
+                                f"network's ({len(known)} of {len(scales)} images)" if known else "")
+        if len(known) < len(scales):
+            proto["depth_scale"] += ("; " if known else "") + (
+                f"{len(scales) - len(known)} image(s) without disp_occ_0: network units (scale 1), so the "
+                "threshold is in the network's depth units there")
+        counts["images_gt_scaled"] = float(len(known))
     return {"task": "segmentation", "benchmark": "kitti2015_obj_map", "metrics": r, "counts": counts,
-            "protocol": {"classes": "2 (obj_map > 0 = moving)", "aggregation": "confusion matrix pooled over images",
-                         "confusion_matrix": cm.matrix.tolist()}}
+            "protocol": proto}
 
 
 def run_sceneflow(args):
@@ -401,6 +563,8 @@ def run_synthetic(args):
                          "odometry": "5-frame ATE of chained poses", "segmentation": "||M_d|| > 0.5 m, pooled"}}
 
 
+CHECKPOINT_TASKS = ("depth", "flow", "odometry", "segmentation", "synthetic")
+
 TASKS = {"depth": run_depth, "flow": run_flow, "odometry": run_odometry, "segmentation": run_segmentation,
          "sceneflow": run_sceneflow, "make3d": run_make3d, "synthetic": run_synthetic}
 
@@ -415,8 +579,13 @@ def build_parser():
         s.add_argument("--gt", required=name != "synthetic", help=gt_help)
         s.add_argument("--pred", help=pred_help)
         s.add_argument("--checkpoint", help="synthetic: an epc.train run directory" if name == "synthetic"
-                       else f"evaluate a trained model instead of --pred ({NOT_AVAILABLE})")
+                       else "an epc.train run directory (or checkpoint.pt): run its networks on the benchmark "
+                       "instead of --pred" + ("" if name in CHECKPOINT_TASKS else f" ({NOT_AVAILABLE})"))
         s.add_argument("--out", help="write the result as JSON to this path")
+        if name != "synthetic":
+            s.add_argument("--size", metavar="HxW", help="--checkpoint: network input size, multiples of 8 "
+                           "(default the run's data.height x data.width)")
+            s.add_argument("--device", default="cpu", help="--checkpoint: torch device (default cpu)")
         return s
 
     s = add("depth", "KITTI Eigen depth (per image, then mean; SfMLearner / monodepth2 protocol)",
@@ -432,6 +601,8 @@ def build_parser():
                    help="max GT depth and clamp, metres (80; 50 for cap-50 rows)")
     s.add_argument("--no-garg-crop", action="store_true", help="evaluate the whole image")
     s.add_argument("--no-median-scaling", action="store_true", help="stereo / metric: no per-image median scaling")
+    s.add_argument("--split-file", help="--checkpoint: KITTI raw frame list (default the shipped "
+                   "eigen/test_files.txt, 697 frames); --gt is then the KITTI raw root")
 
     s = add("flow", "optical flow: KITTI 2012/2015 (noc/occ/all, Fl pooled and per image), Sintel, Middlebury",
             "GT folder: KITTI flow_occ/, flow_noc/, obj_map/ (*.png); Sintel flow/**/*.flo + occlusions/ "
@@ -444,6 +615,8 @@ def build_parser():
                         "kitti2015 (official devkit), per_image for kitti2012")
     s.add_argument("--sintel-exclude-invalid", action="store_true",
                    help="Sintel: leave out the pixels of invalid/ (default: every pixel counts)")
+    s.add_argument("--sintel-pass", choices=("clean", "final"), default="final",
+                   help="Sintel --checkpoint: the rendering pass whose frames are fed (default final)")
 
     s = add("odometry", "KITTI odometry: t_err / r_err (devkit segments), ATE / RPE (kitti-odom-eval), 5-frame ATE",
             "folder of GT pose files NN.txt (12 floats per line)",
@@ -455,7 +628,9 @@ def build_parser():
     s = add("segmentation", "moving-object segmentation on KITTI 2015 obj_map (2 classes, pooled confusion matrix)",
             "folder holding obj_map/*.png (or the PNGs themselves)",
             "folder of masks named like the GT: PNG (> 0 = moving) or .npy (> --threshold)")
-    s.add_argument("--threshold", type=float, default=0.5, help="threshold of .npy mask probabilities")
+    s.add_argument("--threshold", type=float, default=0.5,
+                   help="threshold of .npy mask probabilities; --checkpoint: of the HMP ||M_d|| (metres where "
+                        "disp_occ_0 gives the scale)")
 
     add("sceneflow", "KITTI 2015 scene flow D1 / D2 / FL / SF (pooled, bg / fg / all)",
         "folder with disp_occ_0/, disp_occ_1/, flow_occ/ (obj_map/ optional)",
@@ -474,11 +649,18 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        if args.checkpoint and args.task != "synthetic":
-            raise EvalInputError(f"--checkpoint: {NOT_AVAILABLE}")
-        if args.task != "synthetic" and not args.pred:
-            raise EvalInputError("--pred is required (the --checkpoint mode is " + NOT_AVAILABLE + ")")
+        if args.task != "synthetic":
+            if args.checkpoint and args.pred:
+                raise EvalInputError("give --pred or --checkpoint, not both")
+            if args.checkpoint and (args.task not in CHECKPOINT_TASKS or getattr(args, "benchmark", "") == "middlebury"):
+                raise EvalInputError(f"--checkpoint: {NOT_AVAILABLE}")
+            if not args.checkpoint and not args.pred:
+                raise EvalInputError("--pred DIR (or --checkpoint RUN_DIR) is required")
         result = TASKS[args.task](args)
+        if args.checkpoint and args.task != "synthetic":
+            h, w = args._nets.size
+            result["protocol"]["predictions"] = (f"checkpoint {args.checkpoint}: networks run at {h}x{w} "
+                                                 "(eval mode, no gradient), resized to the GT size")
     except (OSError, ValueError) as e:  # missing / unreadable files name themselves
         print(f"epc.eval {args.task}: error: {e}", file=sys.stderr)
         return 2
