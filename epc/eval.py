@@ -6,14 +6,15 @@ JSON holding the metrics, the protocol variant that ran and the numbers of frame
 Run `python -m epc.eval TASK -h` for the layouts each task expects.
 
 `synthetic --checkpoint RUN_DIR` runs a trained epc.train run on the held-out synthetic worlds of
-its configuration. `depth`, `flow` (kitti2015, kitti2012, sintel), `odometry` and `segmentation`
-take --checkpoint RUN_DIR instead of --pred: the networks of the run (eval mode, no gradient) run on
+its configuration. Every other task (flow: kitti2015, kitti2012, sintel) takes --checkpoint RUN_DIR
+instead of --pred: the networks of the run (eval mode, no gradient) run on
 the benchmark's frames at the run's network size (data.height x data.width, or --size HxW) and the
 predictions are scored by the same code as --pred (epc.inference); "protocol" says so. For depth,
 --gt is the KITTI raw root (frames of --split-file, default the shipped Eigen test list, GT from the
-Velodyne scans); for odometry the KITTI odometry root (sequences/, poses/); for flow and
-segmentation the benchmark folder (KITTI: training/ with image_2/; Sintel: training/).
-Not available yet: --checkpoint with sceneflow, make3d and flow --benchmark middlebury.
+Velodyne scans); for odometry the KITTI odometry root (sequences/, poses/); for flow, segmentation
+and sceneflow the benchmark folder (KITTI: training/ with image_2/, calib_cam_to_cam/; Sintel:
+training/); for make3d the Make3D root (Test134/img-*.jpg, Gridlaserdata/*.mat; needs scipy; the
+network sees the 2:1 centre crop). Not available yet: --checkpoint with flow --benchmark middlebury.
 """
 import argparse
 import glob
@@ -27,8 +28,8 @@ import numpy as np
 from epc import evaluate as ev
 
 NOT_AVAILABLE = ("not available yet for this task: running a checkpoint on it (available for depth, flow "
-                 "kitti2015/kitti2012/sintel, odometry, segmentation, synthetic); write predictions to files "
-                 "and pass --pred")
+                 "kitti2015/kitti2012/sintel, odometry, segmentation, sceneflow, make3d, synthetic); write "
+                 "predictions to files and pass --pred")
 
 
 class EvalInputError(ValueError):
@@ -196,13 +197,26 @@ def _ckpt_trajectory(args, seq):
     return _io().read_kitti_poses(pose_path), np.arange(first, first + len(est)), est
 
 
+def _hmp(nets, s, scale=None):
+    """HMP of a KittiFlow sample, frame t against t+1: (depth_t, depth_t+1, flow t -> t+1, ParsedMotion),
+    depths and pose translation multiplied by scale (None: network units)."""
+    import torch
+
+    from epc.hmp import parse_motion
+
+    depth = nets.depth(torch.stack([s["target"], s["sources"][1]]))
+    fw, bw = nets.flows(s["target"], s["sources"][1])
+    T = nets.poses(s["target"], s["sources"][0], s["sources"][1])[:, 1].float()
+    k = 1.0 if scale is None else scale
+    T[:, :3, 3] *= k
+    return depth * k, fw, parse_motion(depth[:1] * k, depth[1:] * k, fw, bw, s["K"][None], T, 0.0)
+
+
 def _ckpt_moving(args):
     """stem, GT size -> (moving mask (H, W) bool, depth scale): HMP ||M_d|| > --threshold of frame t
     against t+1, depth and pose median-scaled to the depth of disp_occ_0 (f * 0.54 m / d) where there."""
     import cv2
-    import torch
 
-    from epc.hmp import parse_motion
     from epc.inference import resize_map
 
     nets, get = _kitti_flow_samples(args, need_K=True)
@@ -210,9 +224,7 @@ def _ckpt_moving(args):
     def predict(stem, size):
         s = get(stem)
         H0, W0 = size
-        depth = nets.depth(torch.stack([s["target"], s["sources"][1]]))
-        fw, bw = nets.flows(s["target"], s["sources"][1])
-        T = nets.poses(s["target"], s["sources"][0], s["sources"][1])[:, 1].float()
+        depth = nets.depth(s["target"])
         scale = None
         if "disp_gt" in s:
             fx = float(s["K"][0, 0]) * W0 / nets.size[1]
@@ -220,12 +232,55 @@ def _ckpt_moving(args):
             valid = s["disp_valid"][0].numpy() & (gt > 0)
             if valid.any():
                 scale = float(np.median(gt[valid]) / np.median(resize_map(depth[0], (H0, W0))[valid]))
-        k = 1.0 if scale is None else scale
-        T[:, :3, 3] *= k
-        parsed = parse_motion(depth[:1] * k, depth[1:] * k, fw, bw, s["K"][None], T, 0.0)
+        parsed = _hmp(nets, s, scale)[2]
         m = parsed.moving(args.threshold)[0, 0].numpy().astype(np.uint8)
         return cv2.resize(m, (W0, H0), interpolation=cv2.INTER_NEAREST) > 0, scale
     return predict
+
+
+MONO_SCENEFLOW = ("disp0 = f b / (k D_t); disp1 = f b / (k D1) with D1 the depth in frame t+1 of the point seen at "
+                  "each pixel of t: D_t+1(p + F) where the HMP visibility V > 0.5, else the rigid z of T phi(p | D_t); "
+                  "k = median(f b / disp_occ_0) / median(D_t) per image (epc.evaluate.mono_sceneflow_disparities, "
+                  f"b = {ev.KITTI_BASELINE} m); flow = the flow network, upsampled with vector scaling")
+
+
+def _ckpt_sceneflow(args):
+    """stem, disp_occ_0 -> (disp0, disp1, flow) at the GT size, as MONO_SCENEFLOW says."""
+    import torch
+
+    from epc.inference import resize_map
+
+    nets, get = _kitti_flow_samples(args, need_K=True)
+
+    def predict(stem, disp0_gt):
+        s = get(stem)
+        size = disp0_gt.shape
+        depth, fw, parsed = _hmp(nets, s)
+        d1 = torch.where(parsed.visibility > 0.5, parsed.sampled_depth, parsed.projected_depth)
+        fx = float(s["K"][0, 0]) * size[1] / nets.size[1]
+        p0, p1, _ = ev.mono_sceneflow_disparities(resize_map(depth[0], size), resize_map(d1, size), disp0_gt, fx)
+        return p0, p1, ev.upsample_flow(fw, size)[0].permute(1, 2, 0).double().numpy()
+    return predict
+
+
+def _ckpt_make3d_pairs(args):
+    """(name, GT grid, depth of the 2:1 centre crop) on root/Test134 + root/Gridlaserdata (needs scipy)."""
+    from epc.data.kitti import resize_image
+    from epc.data.other import Make3D
+
+    nets = _networks(args)
+    ds = Make3D(_require(args.gt, "folder"), None, None)
+    for i, name in enumerate(ds.names):
+        s = ds[i]
+        crop = ev.make3d_crop_image(s["target"].permute(1, 2, 0).numpy())
+        x = _chw(resize_image(crop, *nets.size))
+        yield name, s["depth_gt"][0].double().numpy(), nets.depth(x)[0, 0].double().numpy()
+
+
+def _chw(img):
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -486,7 +541,10 @@ def run_segmentation(args):
 def run_sceneflow(args):
     io = _io()
     _require(args.gt, "folder")
-    _require(args.pred, "folder")
+    if args.checkpoint:
+        predict = _ckpt_sceneflow(args)
+    else:
+        _require(args.pred, "folder")
     names = sorted(os.path.basename(f) for f in glob.glob(os.path.join(args.gt, "disp_occ_0", "*.png")))
     if not names:
         raise EvalInputError(f"{args.gt}: expected the KITTI 2015 layout disp_occ_0/, disp_occ_1/, flow_occ/ "
@@ -504,9 +562,12 @@ def run_sceneflow(args):
         g0 = io.read_kitti_disparity_png(os.path.join(args.gt, "disp_occ_0", name))[0]
         g1 = io.read_kitti_disparity_png(os.path.join(args.gt, "disp_occ_1", name))[0]
         fg, fv = io.read_kitti_flow_png(os.path.join(args.gt, "flow_occ", name))
-        p0 = est_disp(_require(os.path.join(args.pred, "disp_0", name)))
-        p1 = est_disp(_require(os.path.join(args.pred, "disp_1", name)))
-        pf = io.read_kitti_flow_png(_require(os.path.join(args.pred, "flow", name)))[0]
+        if args.checkpoint:
+            p0, p1, pf = predict(os.path.splitext(name)[0], g0)
+        else:
+            p0 = est_disp(_require(os.path.join(args.pred, "disp_0", name)))
+            p1 = est_disp(_require(os.path.join(args.pred, "disp_1", name)))
+            pf = io.read_kitti_flow_png(_require(os.path.join(args.pred, "flow", name)))[0]
         obj = io.read_png_mask(os.path.join(obj_dir, name)) if os.path.isdir(obj_dir) else None
         acc.add(g0, g1, fg, fv, p0, p1, pf, obj)
     r = acc.result()
@@ -516,20 +577,25 @@ def run_sceneflow(args):
                          "outlier": "> 3 px and > 5 % of the GT (disparity or flow magnitude)",
                          "sf": "any of D1, D2, FL on pixels valid in all three GT maps",
                          "invalid_estimates": "disparity -1 (MATLAB devkit disp_read.m; no interpolation)",
-                         "bg_fg": "obj_map (0 = background)" if os.path.isdir(obj_dir) else "no obj_map"}}
+                         "bg_fg": "obj_map (0 = background)" if os.path.isdir(obj_dir) else "no obj_map",
+                         **({"mono_disparities": MONO_SCENEFLOW} if args.checkpoint else {})}}
 
 
 def run_make3d(args):
     _require(args.gt, "folder")
-    _require(args.pred, "folder")
-    rels = _rel_files(args.gt, "*.npy")
-    if not rels:
-        raise EvalInputError(f"{args.gt}: no .npy GT grid found (55 x 305 depth, metres)")
+    if args.checkpoint:
+        args.pred_full_image = False
+        pairs = _ckpt_make3d_pairs(args)
+    else:
+        _require(args.pred, "folder")
+        rels = _rel_files(args.gt, "*.npy")
+        if not rels:
+            raise EvalInputError(f"{args.gt}: no .npy GT grid found (55 x 305 depth, metres)")
+        pairs = ((rel, _load_npy(os.path.join(args.gt, rel)),
+                  np.squeeze(_load_npy(_find(args.pred, os.path.splitext(rel)[0], (".npy",), "prediction"))))
+                 for rel in rels)
     acc = ev.MeanAccumulator()
-    for rel in rels:
-        stem = os.path.splitext(rel)[0]
-        g = _load_npy(os.path.join(args.gt, rel))
-        p = np.squeeze(_load_npy(_find(args.pred, stem, (".npy",), "prediction")))
+    for rel, g, p in pairs:
         try:
             acc.add(ev.eval_depth_make3d(g, p, pred_is_cropped=not args.pred_full_image))
         except ValueError as e:
@@ -537,7 +603,8 @@ def run_make3d(args):
     r = acc.result()
     counts = {"images": r.pop("n_images"), "pixels": r.pop("n_pixels")}
     return {"task": "make3d", "benchmark": "make3d_c1", "metrics": r, "counts": counts,
-            "protocol": {"mask": "0 < gt < 70 m", "crop": "2:1 centre crop; grid rows 17..38",
+            "protocol": {"mask": "0 < gt < 70 m", "crop": "2:1 centre crop; grid rows 17..38" + (
+                             " (the crop of the image is the network input)" if args.checkpoint else ""),
                          "scaling": "per-image median", "resize": "bilinear, prediction to the grid",
                          "aggregation": "per image, then mean"}}
 
@@ -563,7 +630,7 @@ def run_synthetic(args):
                          "odometry": "5-frame ATE of chained poses", "segmentation": "||M_d|| > 0.5 m, pooled"}}
 
 
-CHECKPOINT_TASKS = ("depth", "flow", "odometry", "segmentation", "synthetic")
+CHECKPOINT_TASKS = ("depth", "flow", "odometry", "segmentation", "sceneflow", "make3d", "synthetic")
 
 TASKS = {"depth": run_depth, "flow": run_flow, "odometry": run_odometry, "segmentation": run_segmentation,
          "sceneflow": run_sceneflow, "make3d": run_make3d, "synthetic": run_synthetic}
@@ -633,11 +700,13 @@ def build_parser():
                         "disp_occ_0 gives the scale)")
 
     add("sceneflow", "KITTI 2015 scene flow D1 / D2 / FL / SF (pooled, bg / fg / all)",
-        "folder with disp_occ_0/, disp_occ_1/, flow_occ/ (obj_map/ optional)",
+        "folder with disp_occ_0/, disp_occ_1/, flow_occ/ (obj_map/ optional); --checkpoint: also image_2/ "
+        "and calib_cam_to_cam/ (the KITTI 2015 training folder)",
         "folder in the KITTI submission layout: disp_0/, disp_1/, flow/ (PNGs)")
 
     s = add("make3d", "Make3D C1 (per image, median scaling, < 70 m)",
-            "folder of .npy GT grids (55, 305), metres (Position3DGrid[..., 3] of the .mat files)",
+            "folder of .npy GT grids (55, 305), metres (Position3DGrid[..., 3] of the .mat files); --checkpoint: "
+            "the Make3D root (Test134/img-*.jpg, Gridlaserdata/depth_sph_corr-*.mat; needs scipy)",
             "folder of .npy depth predictions named like the GT")
     s.add_argument("--pred-full-image", action="store_true",
                    help="predictions cover the full image (default: the 2:1 centre crop)")

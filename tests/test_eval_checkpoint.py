@@ -67,9 +67,10 @@ def kitti2015(tmp_path):
         cv2.imwrite(str(root / "obj_map" / f"{i:06d}_10.png"), obj)
         shutil.copy(data("kitti_raw_2011_09_26_calib", DATE, "calib_cam_to_cam.txt"),
                     root / "calib_cam_to_cam" / f"{i:06d}.txt")
-    os.makedirs(root / "disp_occ_0")
-    for i in (0, 1):
-        io.write_kitti_disparity_png(str(root / "disp_occ_0" / f"{i:06d}_10.png"), np.full(size, 20.0))
+    for d in ("disp_occ_0", "disp_occ_1"):
+        os.makedirs(root / d)
+        for i in (0, 1):
+            io.write_kitti_disparity_png(str(root / d / f"{i:06d}_10.png"), np.full(size, 20.0 - (d[-1] == "1")))
     return root
 
 
@@ -116,6 +117,35 @@ def test_segmentation(run_dir, kitti2015, tmp_path, capsys):
     r = result(out)
     assert r["counts"]["images_gt_scaled"] == 0 and "network units" in r["protocol"]["depth_scale"]
     assert r["counts"]["pixels"] == 2 * 40 * 120
+
+
+def test_sceneflow(run_dir, kitti2015, tmp_path, capsys):
+    out = tmp_path / "sf.json"
+    code, stdout, err = run(capsys, ["sceneflow", "--gt", str(kitti2015), "--checkpoint", run_dir, "--out", str(out)])
+    assert code == 0, err
+    assert "sf_all" in stdout
+    r = result(out)
+    finite(r["metrics"], ("d1_all", "d2_all", "fl_all", "sf_all", "sf_bg", "sf_fg"))
+    assert r["counts"]["n_images"] == 2 and r["counts"]["n_d1_all"] == 2 * 40 * 120
+    assert r["counts"]["n_sf_all"] == 2 * 30 * 120 and "mono_disparities" in r["protocol"]
+
+
+def test_make3d(run_dir, tmp_path, capsys):
+    scipy_io = pytest.importorskip("scipy.io", reason="Make3D needs scipy (optional)")
+    root = tmp_path / "make3d"
+    os.makedirs(root / "Gridlaserdata")
+    for name in ("a", "b"):
+        textured(root / "Test134" / f"img-{name}.jpg", ord(name), (160, 120))
+        grid = np.zeros((55, 305, 4))
+        grid[..., 3] = np.linspace(5, 80, 305)
+        scipy_io.savemat(str(root / "Gridlaserdata" / f"depth_sph_corr-{name}.mat"), {"Position3DGrid": grid})
+    out = tmp_path / "m3d.json"
+    code, stdout, err = run(capsys, ["make3d", "--gt", str(root), "--checkpoint", run_dir, "--out", str(out)])
+    assert code == 0, err
+    assert "abs_rel" in stdout
+    r = result(out)
+    finite(r["metrics"], ("abs_rel", "sq_rel", "rmse", "rmse_log"))
+    assert r["counts"]["images"] == 2 and r["counts"]["pixels"] == 2 * 21 * (grid[0, :, 3] < 70).sum()   # rows 17..38
 
 
 def test_depth_eigen_from_velodyne(run_dir, tmp_path, capsys):
@@ -181,9 +211,8 @@ def test_checkpoint_errors(run_dir, kitti2015, tmp_path, capsys):
     assert code == 2 and "--size" in err
     code, _, err = run(capsys, ["flow", "--gt", gt, "--checkpoint", run_dir, "--pred", gt])
     assert code == 2 and "not both" in err
-    for argv in (["make3d", "--gt", gt], ["sceneflow", "--gt", gt], ["flow", "--benchmark", "middlebury", "--gt", gt]):
-        code, _, err = run(capsys, argv + ["--checkpoint", run_dir])
-        assert code == 2 and "not available yet for this task" in err
+    code, _, err = run(capsys, ["flow", "--benchmark", "middlebury", "--gt", gt, "--checkpoint", run_dir])
+    assert code == 2 and "not available yet for this task" in err
     shutil.rmtree(kitti2015 / "calib_cam_to_cam")       # segmentation needs the intrinsics
     code, _, err = run(capsys, ["segmentation", "--gt", gt, "--checkpoint", run_dir])
     assert code == 2 and "calib_cam_to_cam" in err

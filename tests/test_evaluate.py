@@ -434,7 +434,7 @@ def test_cli_errors_name_the_file_and_unavailable_modes(tmp_path, capsys):
     assert "no checkpoint" in capsys.readouterr().err
     assert cli.main(["depth", "--gt", str(tmp_path), "--checkpoint", "x.pt"]) == 2
     assert "x.pt: no checkpoint" in capsys.readouterr().err
-    assert cli.main(["make3d", "--gt", str(tmp_path), "--checkpoint", "x.pt"]) == 2
+    assert cli.main(["flow", "--benchmark", "middlebury", "--gt", str(tmp_path), "--checkpoint", "x.pt"]) == 2
     assert "not available yet for this task" in capsys.readouterr().err
     (tmp_path / "gt" / "flow_occ").mkdir(parents=True)
     (tmp_path / "gt" / "flow_occ" / "000000_10.png").write_bytes(b"")
