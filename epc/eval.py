@@ -175,7 +175,7 @@ def _ckpt_depth_pairs(args):
     nets = _networks(args)
     split = args.split_file or split_path("eigen", "test_files.txt")
     ds = KittiRawSnippets(_require(args.gt, "folder"), split, *nets.size, cameras=(2,), edge="repeat",
-                          with_depth_gt=True)
+                          with_depth_gt=True, depth_cache_dir=args.gt_cache or None)
     if not len(ds):
         raise EvalInputError(f"{split}: no frame of the split found under {args.gt}")
     for i, name in enumerate(ds.names):
@@ -668,6 +668,8 @@ def build_parser():
                    help="max GT depth and clamp, metres (80; 50 for cap-50 rows)")
     s.add_argument("--no-garg-crop", action="store_true", help="evaluate the whole image")
     s.add_argument("--no-median-scaling", action="store_true", help="stereo / metric: no per-image median scaling")
+    s.add_argument("--gt-cache", default="~/.cache/epc/kitti_depth_gt",
+                   help="--checkpoint: where the velodyne GT depth maps are cached (empty string: no cache)")
     s.add_argument("--split-file", help="--checkpoint: KITTI raw frame list (default the shipped "
                    "eigen/test_files.txt, 697 frames); --gt is then the KITTI raw root")
 

@@ -161,6 +161,18 @@ def test_raw_depth_gt(raw_root, tmp_path):
     ref = io.velodyne_to_depth_raw(str(raw_root / DATE), str(velo))
     np.testing.assert_array_equal(depth[0].numpy(), ref)
     assert (ref > 0).sum() > 500
+    # The GT cache: generated once, then read back even without the scan.
+    cache = tmp_path / "gt_cache"
+    with pytest.warns(UserWarning):
+        cached = KittiRawSnippets(str(raw_root), s, 32, 104, with_depth_gt=True, skip_bad=True,
+                                  depth_cache_dir=str(cache))
+    np.testing.assert_array_equal(cached[0]["depth_gt"][0].numpy(), ref)
+    assert len(list(cache.glob("*.npz"))) == 1
+    np.testing.assert_array_equal(cached[0]["depth_gt"][0].numpy(), ref)   # read from the cache
+    pts[:, 0] *= 0.5
+    pts.tofile(velo)                                       # a changed scan is not served stale
+    os.utime(velo, ns=(1, 1))
+    assert not np.array_equal(cached[0]["depth_gt"][0].numpy(), ref)
 
 
 def test_shipped_eigen_split():

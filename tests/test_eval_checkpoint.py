@@ -165,9 +165,10 @@ def test_depth_eigen_from_velodyne(run_dir, tmp_path, capsys):
     split.write_text("".join(f"{DATE}/{DRIVE}/image_02/data/{n:010d}.png\n" for n in (0, 2)))   # edges: repeat
     out = tmp_path / "depth.json"
     code, stdout, err = run(capsys, ["depth", "--gt", str(root), "--split-file", str(split), "--checkpoint", run_dir,
-                                     "--out", str(out)])
+                                     "--out", str(out), "--gt-cache", str(tmp_path / "gt_cache")])
     assert code == 0, err
     assert "abs_rel" in stdout
+    assert len(list((tmp_path / "gt_cache").glob("*.npz"))) == 2   # velodyne GT generated once, cached
     r = result(out)
     finite(r["metrics"], ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"))
     assert r["counts"]["images"] == 2 and r["counts"]["pixels"] > 200

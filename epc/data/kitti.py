@@ -30,6 +30,7 @@ Example::
                           height=128, width=416, edge="repeat", with_depth_gt=True)
     sample = ds[0]   # target (3,128,416), sources (2,3,128,416), K, depth_gt (1,375,1242)
 """
+import hashlib
 import os
 import re
 import warnings
@@ -300,11 +301,13 @@ class KittiRawSnippets(SnippetDataset):
     with_depth_gt: adds "depth_gt" (1, H0, W0) metres from the frame's Velodyne scan
       (``velodyne_points/data/%010d.bin``) by the Eigen protocol, io.velodyne_to_depth_raw,
       with the depth value ``depth`` ("velodyne_x" reference, or "camera_z").
+    depth_cache_dir: if given, every generated GT depth map is cached there (compressed .npz,
+      keyed by drive, frame, camera, depth mode and image size) and read back on later runs.
     """
 
     def __init__(self, root, split_file, height, width, stereo=False, cameras=(2, 3),
                  static_frames=None, exclude_scenes=None, edge="skip", with_depth_gt=False,
-                 depth="velodyne_x", skip_bad=False, verify=False):
+                 depth="velodyne_x", skip_bad=False, verify=False, depth_cache_dir=None):
         super().__init__(height, width, stereo, skip_bad, verify)
         if edge not in ("skip", "repeat"):
             raise ValueError(f"edge must be 'skip' or 'repeat', got {edge!r}")
@@ -312,6 +315,7 @@ class KittiRawSnippets(SnippetDataset):
         self.edge = edge
         self.with_depth_gt = with_depth_gt
         self.depth = depth
+        self.depth_cache_dir = os.path.expanduser(depth_cache_dir) if depth_cache_dir else None
         self.edge_skipped = 0
         self.static_removed = 0
         self._frames_cache = {}
@@ -421,10 +425,31 @@ class KittiRawSnippets(SnippetDataset):
         sample = super()._load(entry)
         if "velo" in entry:
             H0, W0 = (int(x) for x in sample["orig_size"])
-            depth = io.velodyne_to_depth_raw(entry["calib_dir"], entry["velo"], entry["camera"],
-                                             image_size=(W0, H0), depth=self.depth)
-            sample["depth_gt"] = _map(depth)
+            sample["depth_gt"] = _map(self._depth_gt(entry, W0, H0))
         return sample
+
+    def _depth_gt(self, entry, W0, H0):
+        """The Eigen-protocol GT depth of an entry, through the cache when there is one."""
+        cache = None
+        if self.depth_cache_dir:
+            # Keyed by the scan's absolute path, size and time stamp too: another root or a changed
+            # scan never reads a stale map.
+            velo = os.path.abspath(entry["velo"])
+            st = os.stat(velo) if os.path.exists(velo) else None
+            stamp = f"{st.st_size}-{st.st_mtime_ns}" if st else "gone"
+            key = hashlib.sha1(f"{velo}|{stamp}|{entry['camera']}|{self.depth}|{W0}x{H0}".encode()).hexdigest()[:20]
+            cache = os.path.join(self.depth_cache_dir, f"{os.path.basename(velo)}.{key}.npz")
+            if os.path.exists(cache):
+                with np.load(cache) as data:
+                    return data["depth"]
+        depth = io.velodyne_to_depth_raw(entry["calib_dir"], entry["velo"], entry["camera"],
+                                         image_size=(W0, H0), depth=self.depth)
+        if cache:
+            os.makedirs(self.depth_cache_dir, exist_ok=True)
+            tmp = f"{cache}.{os.getpid()}.tmp.npz"
+            np.savez_compressed(tmp, depth=depth.astype(np.float32))
+            os.replace(tmp, cache)
+        return depth
 
 
 # ---------------------------------------------------------------------------------------------
