@@ -205,10 +205,13 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
             if not need_depth:
                 continue
             if F_ts is None:
-                # No flow yet (stage 1): no visibility or moving mask, as the paper's depth-only stage.
+                # No flow yet (stage 1): no visibility or moving mask, as the paper's depth-only
+                # stage; only pixels whose match falls outside the source image are left out (they
+                # carry no information, and counting them punishes every forward motion).
                 rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
                 if need["dvs"]:
-                    terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, rigid)[0], torch.ones_like(depth_t))
+                    synthesized, inside = epc_ops.warp(I_s, rigid)
+                    terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, synthesized, inside)
                 continue
             depth_s = 1 / disp_sources[s][l][:, :1]
             # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.
