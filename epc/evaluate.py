@@ -303,14 +303,12 @@ def upsample_flow(flow, size):
     """
     H, W = size
     if hasattr(flow, "detach"):
-        import torch.nn.functional as F
+        from .models import upsample_flow as upsample_flow_torch  # the one torch implementation
 
         x = flow[None] if flow.dim() == 3 else flow
         if x.dim() != 4 or x.shape[1] != 2:
             raise ValueError(f"flow: expected a torch (2, h, w) or (B, 2, h, w) tensor, got {tuple(flow.shape)}")
-        h, w = x.shape[-2:]
-        y = F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False)
-        y = y * y.new_tensor([W / w, H / h]).view(1, 2, 1, 1)
+        y = upsample_flow_torch(x, (H, W))
         return y[0] if flow.dim() == 3 else y
     import cv2
 

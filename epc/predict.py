@@ -57,8 +57,9 @@ import torch
 from .data import io
 from .data.kitti import resize_image
 from .data.other import DEFAULT_FOV_DEG, IMAGE_EXTENSIONS, intrinsics_from_fov
-from .geometry import pose_vec_to_mat, scale_intrinsics
+from .geometry import scale_intrinsics
 from .hmp import parse_motion
+from .inference import Networks, resize_map
 from .models import INPUT_MULTIPLE, upsample_flow
 from .visualize import colorize_depth, flow_to_color, overlay_mask
 
@@ -209,19 +210,12 @@ def draw_trajectory(poses, path, size=512, margin=40):
 
 # ----------------------------------------------------------------------------- the work
 
-def _resize_map(x, size):
-    """(B, C, h, w) tensor -> (B, C, H, W), bilinear."""
-    if tuple(x.shape[2:]) == tuple(size):
-        return x
-    return torch.nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=False)
-
-
 class Predictor:
     """Runs the networks frame by frame over a sliding window of three frames, so memory does
     not grow with the length of a video."""
 
     def __init__(self, nets, net_size, device, K_input, fov, alpha_s, moving_threshold, out_dir):
-        self.nets = {k: v.to(device).eval() for k, v in nets.items()}
+        self.nets = Networks(nets, net_size, device)   # the same network runner as epc.eval --checkpoint
         self.net_size, self.device = net_size, device
         self.K_input, self.fov = K_input, fov
         self.alpha_s, self.threshold, self.out = alpha_s, moving_threshold, out_dir
@@ -242,23 +236,18 @@ class Predictor:
         small = resize_image(rgb, *self.net_size)
         return torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1)))[None].to(self.device)
 
-    def depth(self, x):
-        return 1.0 / self.nets["depth"](x)[0][:, :1].float()
-
     def write_depth(self, t, depth):
-        full = _resize_map(depth.cpu(), self.input_size)[0, 0].numpy().astype(np.float32)
+        full = resize_map(depth, self.input_size).astype(np.float32)
         np.save(os.path.join(self.out, "depth", f"{t:06d}.npy"), full)
         write_rgb(os.path.join(self.out, "depth", f"{t:06d}.png"), colorize_depth(full))
         self.counts["depth"] += 1
 
     def pair(self, t, x_prev, x_t, x_next, depth_t, depth_next, rgb):
         """Flow t -> t+1, the pose T_{t->t+1} and the HMP of frame t against t+1."""
-        forward, backward = self.nets["flow"](x_t, x_next, both_directions=True)
-        flow_ts, flow_st = forward[0].float().cpu(), backward[0].float().cpu()
-        vec = self.nets["motion"](torch.cat([x_t, x_prev, x_next], 1))
-        T = pose_vec_to_mat(vec[:, 1].float().cpu())
-        self.steps.append(T[0].double().numpy())
-        parsed = parse_motion(depth_t.cpu(), depth_next.cpu(), flow_ts, flow_st, self.K_net, T, self.alpha_s)
+        flow_ts, flow_st = self.nets.flows(x_t, x_next)
+        T = self.nets.poses(x_t, x_prev, x_next)[:, 1]
+        self.steps.append(T[0].numpy())
+        parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, self.K_net, T.float(), self.alpha_s)
         H, W = self.input_size
         name = f"{t:06d}"
         flow = upsample_flow(flow_ts, (H, W))[0].permute(1, 2, 0).numpy().astype(np.float32)
@@ -266,8 +255,8 @@ class Predictor:
         write_rgb(os.path.join(self.out, "flow", name + ".png"), flow_to_color(flow))
         io.write_kitti_flow_png(os.path.join(self.out, "flow", name + "_kitti.png"), flow)
         image = np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
-        V = _resize_map(parsed.visibility, (H, W))[0, 0].numpy()
-        S = _resize_map(parsed.moving_mask, (H, W))[0, 0].numpy()
+        V = resize_map(parsed.visibility, (H, W))
+        S = resize_map(parsed.moving_mask, (H, W))
         write_rgb(os.path.join(self.out, "visibility", name + ".png"),
                   overlay_mask(image, 1 - np.clip(V, 0, 1), OCCLUDED_COLOUR, alpha=0.6))
         write_rgb(os.path.join(self.out, "moving", name + ".png"), overlay_mask(image, S, MOVING_COLOUR, alpha=0.6))
@@ -285,7 +274,7 @@ class Predictor:
         n = 0
         for name, rgb in frames:
             x = self.tensor(rgb, name)
-            frame = (n, rgb, x, self.depth(x))
+            frame = (n, rgb, x, self.nets.depth(x))
             self.write_depth(n, frame[3])
             if cur is not None:
                 if n == 1:
