@@ -613,14 +613,16 @@ def run_synthetic(args):
     """A trained run on the held-out synthetic worlds of its configuration (epc.synthetic_eval)."""
     if not args.checkpoint:
         raise EvalInputError("synthetic: --checkpoint RUN_DIR (an epc.train run directory) is required")
-    from epc.synthetic_eval import Networks, baselines, evaluate_networks
+    from epc.inference import Networks
+    from epc.synthetic_eval import baselines, evaluate_networks
     from epc.train import build_datasets, load_run
 
     config, nets = load_run(args.checkpoint)
     if config.data.source != "synthetic":
         raise EvalInputError(f"synthetic: {args.checkpoint} was trained on {config.data.source!r} data")
     train_set, test_set = build_datasets(config)
-    result = evaluate_networks(Networks(nets["depth"], nets["motion"], nets["flow"]), test_set, config.data.batch_size)
+    result = evaluate_networks(Networks(nets, (config.data.height, config.data.width)), test_set,
+                               config.data.batch_size)
     base = baselines(train_set, test_set)
     metrics = {f"{task}.{k}": v for task, values in result.items() for k, v in values.items()}
     metrics.update({f"baseline.{task}.{k}": v for task, values in base.items() for k, v in values.items()})

@@ -17,33 +17,11 @@ import numpy as np
 import torch
 
 from . import evaluate
-from .geometry import invert_transform, pose_vec_to_mat
+from .geometry import invert_transform
 from .hmp import parse_motion
 
 MOVING_THRESHOLD = 0.5   # metres of unexplained 3D motion per frame (synthetic cars move 0.2-1.8 m/frame)
 DEPTH_CAP = 80.0
-
-
-class Networks:
-    """The three networks run for evaluation (eval mode, no gradient)."""
-
-    def __init__(self, depth, motion, flow):
-        self.depth, self.motion, self.flow = depth, motion, flow
-
-    @torch.no_grad()
-    def depth_of(self, images):
-        return 1 / self.depth(images)[0][:, :1]
-
-    @torch.no_grad()
-    def poses_of(self, target, sources):
-        """T_{t->s} (B, 2, 4, 4) for the (previous, next) sources."""
-        vec = self.motion(torch.cat([target, sources[:, 0], sources[:, 1]], 1))
-        return torch.stack([pose_vec_to_mat(vec[:, k]) for k in range(2)], 1)
-
-    @torch.no_grad()
-    def flows_of(self, image1, image2):
-        forward, backward = self.flow.forward_both(image1, image2)
-        return forward[0], backward[0]
 
 
 def _median_scale(pred, gt):
@@ -52,9 +30,8 @@ def _median_scale(pred, gt):
 
 
 def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_threshold=MOVING_THRESHOLD):
-    """All metrics of the networks on a SyntheticSnippets dataset. Returns the eval.json layout."""
-    for net in (nets.depth, nets.motion, nets.flow):
-        net.eval()
+    """All metrics of the networks (an epc.inference.Networks, which puts them in eval mode) on a
+    SyntheticSnippets dataset. Returns the eval.json layout."""
     depth_acc = evaluate.MeanAccumulator()
     flows = _FlowSplits()
     confusion = evaluate.ConfusionMatrix(2)
@@ -67,10 +44,10 @@ def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_thre
         items = [dataset[k] for k in range(start, min(n, start + batch_size))]
         batch = {key: torch.stack([it[key] for it in items]) for key in items[0]}
         target, sources = batch["target"], batch["sources"]
-        depth = nets.depth_of(torch.cat([target, sources[:, 1]]))
+        depth = nets.depth(torch.cat([target, sources[:, 1]]))
         depth_t, depth_next = depth[:len(items)], depth[len(items):]
-        poses = nets.poses_of(target, sources)
-        flow_ts, flow_st = nets.flows_of(target, sources[:, 1])
+        poses = nets.poses(target, sources[:, 0], sources[:, 1]).float()
+        flow_ts, flow_st = nets.flows(target, sources[:, 1])
         for b, item in enumerate(items):
             gt = item["depth_gt"][0].numpy()
             depth_acc.add(evaluate.eval_depth_kitti(gt, depth_t[b, 0].numpy(), median_scaling=True, cap=DEPTH_CAP,

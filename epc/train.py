@@ -29,7 +29,8 @@ from .data.synthetic import SyntheticSnippets
 from .geometry import pose_vec_to_mat
 from .losses import LossWeights, snippet_losses
 from .models import DepthNet, MotionNet, OptFlowNet
-from .synthetic_eval import Networks, baselines, evaluate_networks
+from .inference import Networks
+from .synthetic_eval import baselines, evaluate_networks
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -299,7 +300,7 @@ def train(config, out_dir, resume=False, progress=True):
                 checkpoint(stage_index, step, optimizer)
         bar.update(step, float(total.detach()) if stage.steps else 0.0, {}, force=True)
         if test_set is not None and writer_rank:
-            results["stages"][stage.name] = evaluate_networks(Networks(nets["depth"], nets["motion"], nets["flow"]),
+            results["stages"][stage.name] = evaluate_networks(Networks(nets, (config.data.height, config.data.width)),
                                                               test_set, config.data.batch_size, config.eval_batches)
         global_offset += stage.steps
         stage_index, step = stage_index + 1, 0
