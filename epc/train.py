@@ -114,6 +114,15 @@ def forward_losses(nets, batch, stage, config):
                           batch["K"], weights, stage.alpha_s, stereo=stereo)
 
 
+MAX_SKIPPED_STEPS = 20   # bf16 updates skipped for non-finite gradients before a stage gives up
+
+
+def non_finite_gradients(nets, trainable):
+    """Names of the trainable parameters whose gradient holds NaN or inf."""
+    return [f"{n}.{name}" for n in trainable for name, p in nets[n].named_parameters()
+            if p.grad is not None and not torch.isfinite(p.grad).all()]
+
+
 def check_finite(total, terms, stage, step):
     if torch.isfinite(total):
         return
@@ -277,6 +286,7 @@ def train(config, out_dir, resume=False, progress=True):
             optimizer.load_state_dict(optimizer_state)
             optimizer_state = None
         bar = Progress(stage.name, stage.steps, progress and writer_rank)
+        skipped = 0
         while step < stage.steps:
             batch = collate(train_set, batch_indices(step, config.data.batch_size, len(train_set), config.seed,
                                                      stage_index, rank, world))
@@ -284,7 +294,19 @@ def train(config, out_dir, resume=False, progress=True):
             check_finite(total, terms, stage, step)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
-            optimizer.step()
+            bad = non_finite_gradients(nets, trainable)
+            if bad and config.precision != "bf16":
+                raise NonFiniteLoss(f"non-finite gradient at stage {stage.name!r}, step {step} in {bad[:3]}; "
+                                    "the last good checkpoint is kept")
+            if bad:
+                # bf16: skip the update, as torch.amp.GradScaler does, so the weights stay finite
+                # (seen with oneDNN's bf16 backward of the 1x1 deepest levels at tiny image sizes).
+                skipped += 1
+                if skipped > MAX_SKIPPED_STEPS:
+                    raise NonFiniteLoss(f"{skipped} bf16 steps with non-finite gradients (last at stage "
+                                        f"{stage.name!r}, step {step}, in {bad[:3]}); use --precision fp32")
+            else:
+                optimizer.step()
             step += 1
             term_values = {k: float(v.detach()) for k, v in terms.as_dict().items()}
             bar.update(step, float(total.detach()), term_values)

@@ -218,3 +218,22 @@ def test_eval_cli_scores_a_trained_run(tmp_path, capsys):
     saved = json.loads((tmp_path / "run" / "eval.json").read_text())
     assert result["metrics"]["depth.abs_rel"] == pytest.approx(saved["depth"]["abs_rel"])
     assert result["metrics"]["baseline.flow.epe_all"] == pytest.approx(saved["baselines"]["flow"]["epe_all"])
+
+
+def test_non_finite_gradients_stop_fp32_and_are_skipped_in_bf16(monkeypatch, tmp_path):
+    def poison(nets, trainable):
+        for p in nets[trainable[0]].parameters():
+            p.grad = torch.full_like(p, float("nan"))
+            break
+        return train_module.__dict__["_real_non_finite"](nets, trainable)
+
+    monkeypatch.setitem(train_module.__dict__, "_real_non_finite", train_module.non_finite_gradients)
+    monkeypatch.setattr(train_module, "non_finite_gradients", poison)
+    c = tiny_config(steps=2)
+    c.stages = c.stages[:1]
+    with pytest.raises(NonFiniteLoss, match="non-finite gradient at stage '1_depth_motion', step 0"):
+        train(c, str(tmp_path / "fp32"), progress=False)
+    c.precision = "bf16"
+    train(c, str(tmp_path / "bf16"), progress=False)   # both updates skipped: weights stay finite
+    state = torch.load(tmp_path / "bf16" / "checkpoint.pt", weights_only=False)
+    assert all(torch.isfinite(v.float()).all() for v in state["networks"]["depth"].values())
