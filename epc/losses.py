@@ -26,6 +26,9 @@ import epc_ops
 from .geometry import invert_transform, scale_intrinsics, stereo_transform
 from .hmp import parse_motion
 
+# Named profiler ranges (``python -m epc.bench step`` reports them; next to free when not profiling).
+scope = torch.profiler.record_function
+
 BETA = 0.85                # weight of the SSIM part of the structural matching cost
 ALPHA_E = 10.0             # edge-aware smoothness sharpness
 SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2
@@ -190,45 +193,55 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         terms = {name: zero for name in sums}
         depth_t = 1 / disp_target[l][:, :1] if disp_target is not None else None
         if need["ds"]:
-            terms["ds"] = 2 ** l * disparity_smoothness(disp_target[l][:, :1], I_t)
+            with scope("loss.ds"):
+                terms["ds"] = 2 ** l * disparity_smoothness(disp_target[l][:, :1], I_t)
         for s, I_s_pyr in enumerate(source_pyramids):
             I_s = I_s_pyr[l]
             F_ts, F_st = (flows_ts[s][l], flows_st[s][l]) if flows_ts is not None else (None, None)
             if F_ts is not None and (need["fvs"] or need["fs"]):
                 # Both flow directions are trained: each warps the other frame onto its own.
-                V_t, V_s = epc_ops.visibility(F_st), epc_ops.visibility(F_ts)
-                if need["fvs"]:
-                    terms["fvs"] = terms["fvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, F_ts)[0], V_t) \
-                        + view_synthesis_loss(I_s, epc_ops.warp(I_t, F_st)[0], V_s)
+                with scope("loss.fvs"):
+                    V_t, V_s = epc_ops.visibility(F_st), epc_ops.visibility(F_ts)
+                    if need["fvs"]:
+                        terms["fvs"] = terms["fvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, F_ts)[0], V_t) \
+                            + view_synthesis_loss(I_s, epc_ops.warp(I_t, F_st)[0], V_s)
                 if need["fs"]:
-                    terms["fs"] = terms["fs"] + 2 ** l * (flow_smoothness(F_ts, I_t) + flow_smoothness(F_st, I_s))
+                    with scope("loss.fs"):
+                        terms["fs"] = terms["fs"] + 2 ** l * (flow_smoothness(F_ts, I_t) + flow_smoothness(F_st, I_s))
             if not need_depth:
                 continue
             if F_ts is None:
                 # No flow yet (stage 1): no visibility or moving mask, as the paper's depth-only
                 # stage; only pixels whose match falls outside the source image are left out (they
                 # carry no information, and counting them punishes every forward motion).
-                rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
-                if need["dvs"]:
-                    synthesized, inside = epc_ops.warp(I_s, rigid)
-                    terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, synthesized, inside)
+                with scope("loss.dvs"):
+                    rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
+                    if need["dvs"]:
+                        synthesized, inside = epc_ops.warp(I_s, rigid)
+                        terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, synthesized, inside)
                 continue
             depth_s = 1 / disp_sources[s][l][:, :1]
             # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.
-            parsed = parse_motion(depth_t, depth_s, F_ts.detach(), F_st.detach(), K_l, poses_ts[s], alpha_s)
-            rigid_mask = parsed.visibility * (1 - parsed.moving_mask.detach())
-            if need["dvs"]:
-                terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, parsed.rigid_flow)[0], rigid_mask)
-            if need["dc"]:
-                terms["dc"] = terms["dc"] + depth_consistency(parsed, rigid_mask)
-            if need["mc"]:
-                terms["mc"] = terms["mc"] + masked_mean(flow_difference(F_ts.detach(), parsed.rigid_flow), rigid_mask)
-            if need["fc"]:
-                terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, parsed.rigid_flow.detach()),
-                                                        1 - parsed.visibility)
+            with scope("hmp"):
+                parsed = parse_motion(depth_t, depth_s, F_ts.detach(), F_st.detach(), K_l, poses_ts[s], alpha_s)
+                rigid_mask = parsed.visibility * (1 - parsed.moving_mask.detach())
+            with scope("loss.dvs"):
+                if need["dvs"]:
+                    terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, parsed.rigid_flow)[0],
+                                                                      rigid_mask)
+            with scope("loss.consistency"):
+                if need["dc"]:
+                    terms["dc"] = terms["dc"] + depth_consistency(parsed, rigid_mask)
+                if need["mc"]:
+                    terms["mc"] = terms["mc"] + masked_mean(flow_difference(F_ts.detach(), parsed.rigid_flow),
+                                                            rigid_mask)
+                if need["fc"]:
+                    terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, parsed.rigid_flow.detach()),
+                                                            1 - parsed.visibility)
         if stereo is not None and (need["cvs"] or need["cs"] or need["lr"]):
-            for name, value in stereo_terms(I_t, right_pyramid[l], disp_target[l], K_l, stereo[1]).items():
-                terms[name] = value
+            with scope("loss.stereo"):
+                for name, value in stereo_terms(I_t, right_pyramid[l], disp_target[l], K_l, stereo[1]).items():
+                    terms[name] = value
         for name, value in terms.items():
             sums[name] = sums[name] + value
             total = total + getattr(weights, name) * value

@@ -79,39 +79,76 @@ def collate(dataset, indices):
 
 # ----------------------------------------------------------------------------- one step
 
-def forward_losses(nets, batch, stage, config):
-    """Runs the networks a stage needs (the frozen ones without gradient) and the losses."""
+def stage_weights(stage, config):
+    """The stage's LossWeights: its lambda vector, plus the stereo weights in depth stages."""
     weights = LossWeights.from_vector(stage.lambdas, cvs=config.stereo_weights[0], cs=config.stereo_weights[1],
                                       lr=config.stereo_weights[2])
-    train_depth = stage.train == "depth_motion"
-    if not train_depth:   # the stereo terms train depth only
+    if stage.train != "depth_motion":   # the stereo terms train depth only
         weights.cvs = weights.cs = weights.lr = 0.0
-    need_depth = any(getattr(weights, n) for n in ("dvs", "ds", "dc", "mc", "fc"))
-    need_flow = any(getattr(weights, n) for n in ("fvs", "fs", "dc", "mc", "fc"))
+    return weights
+
+
+def _autocast(config):
+    # bf16: the networks run under CPU autocast; geometry and losses stay in float32.
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16")
+
+
+def run_depth(nets, batch, stage, config):
+    """Disparities of (target, [source 0, source 1]): each frame's depth once per step, one
+    DepthNet call on the 3B frames."""
     target, sources = batch["target"], batch["sources"]
     B = target.shape[0]
-    disp_t = disp_s = poses = flows_ts = flows_st = None
-    # bf16: the networks run under CPU autocast; geometry and losses stay in float32.
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16")
-    if need_depth:
-        with torch.set_grad_enabled(train_depth), autocast:
-            # Each frame's depth once per step: one DepthNet call on the 3B frames.
-            disps = [d.float() for d in nets["depth"](torch.cat([target, sources[:, 0], sources[:, 1]]))]
-            disp_t = [d[:B] for d in disps]
-            disp_s = [[d[B:2 * B] for d in disps], [d[2 * B:] for d in disps]]
-            vec = nets["motion"](torch.cat([target, sources[:, 0], sources[:, 1]], 1))
-            poses = [pose_vec_to_mat(vec[:, k].float()) for k in range(2)]
-    if need_flow:
-        with torch.set_grad_enabled(not train_depth), autocast:
-            # Both directions for both sources in one call, sharing the feature pyramids.
-            forward, backward = nets["flow"](torch.cat([target, target]), torch.cat([sources[:, 0], sources[:, 1]]),
-                                             both_directions=True)
-            forward, backward = [f.float() for f in forward], [f.float() for f in backward]
-            flows_ts = [[f[:B] for f in forward], [f[B:] for f in forward]]
-            flows_st = [[f[:B] for f in backward], [f[B:] for f in backward]]
-    stereo = (batch["target_right"], float(batch["baseline"][0])) if config.data.stereo and train_depth else None
-    return snippet_losses(target, [sources[:, 0], sources[:, 1]], disp_t, disp_s, flows_ts, flows_st, poses,
+    with torch.set_grad_enabled(stage.train == "depth_motion"), _autocast(config):
+        disps = [d.float() for d in nets["depth"](torch.cat([target, sources[:, 0], sources[:, 1]]))]
+    return [d[:B] for d in disps], [[d[B:2 * B] for d in disps], [d[2 * B:] for d in disps]]
+
+
+def run_motion(nets, batch, stage, config):
+    """T_{t->s} (B, 4, 4) for both sources, from one MotionNet call."""
+    target, sources = batch["target"], batch["sources"]
+    with torch.set_grad_enabled(stage.train == "depth_motion"), _autocast(config):
+        vec = nets["motion"](torch.cat([target, sources[:, 0], sources[:, 1]], 1))
+    return [pose_vec_to_mat(vec[:, k].float()) for k in range(2)]
+
+
+def run_flow(nets, batch, stage, config):
+    """(F_{t->s}, F_{s->t}) per source, 4 scales each: both directions for both sources in one
+    call, sharing the feature pyramids."""
+    target, sources = batch["target"], batch["sources"]
+    B = target.shape[0]
+    with torch.set_grad_enabled(stage.train == "flow"), _autocast(config):
+        forward, backward = nets["flow"](torch.cat([target, target]), torch.cat([sources[:, 0], sources[:, 1]]),
+                                         both_directions=True)
+    forward, backward = [f.float() for f in forward], [f.float() for f in backward]
+    return [[f[:B] for f in forward], [f[B:] for f in forward]], [[f[:B] for f in backward], [f[B:] for f in backward]]
+
+
+def needed_networks(weights):
+    """(depth and motion needed, flow needed) for these loss weights."""
+    return (any(getattr(weights, n) for n in ("dvs", "ds", "dc", "mc", "fc")),
+            any(getattr(weights, n) for n in ("fvs", "fs", "dc", "mc", "fc")))
+
+
+def stage_losses(batch, stage, config, weights, disp_t, disp_s, poses, flows_ts, flows_st):
+    """The loss terms of a batch given the networks' outputs (None where a stage needs none)."""
+    stereo = (batch["target_right"], float(batch["baseline"][0])) \
+        if config.data.stereo and stage.train == "depth_motion" else None
+    sources = batch["sources"]
+    return snippet_losses(batch["target"], [sources[:, 0], sources[:, 1]], disp_t, disp_s, flows_ts, flows_st, poses,
                           batch["K"], weights, stage.alpha_s, stereo=stereo)
+
+
+def forward_losses(nets, batch, stage, config):
+    """Runs the networks a stage needs (the frozen ones without gradient) and the losses."""
+    weights = stage_weights(stage, config)
+    need_depth, need_flow = needed_networks(weights)
+    disp_t = disp_s = poses = flows_ts = flows_st = None
+    if need_depth:
+        disp_t, disp_s = run_depth(nets, batch, stage, config)
+        poses = run_motion(nets, batch, stage, config)
+    if need_flow:
+        flows_ts, flows_st = run_flow(nets, batch, stage, config)
+    return stage_losses(batch, stage, config, weights, disp_t, disp_s, poses, flows_ts, flows_st)
 
 
 MAX_SKIPPED_STEPS = 20   # bf16 updates skipped for non-finite gradients before a stage gives up

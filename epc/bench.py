@@ -1,0 +1,248 @@
+"""Training-step benchmark: ``python -m epc.bench step``.
+
+Times one full training step of each stage kind of Algorithm 1 (1: depth+motion,
+2: flow, 3a: flow-guided depth, 3b: depth-guided flow) and splits it by part:
+
+- each network's forward and backward (the backward is run separately from the
+  loss backward: the networks' outputs are cut from the graph with
+  ``detach().requires_grad_()``, the losses are back-propagated to them, then
+  each network's outputs to its weights);
+- the losses' forward, split by term and the HMP (``torch.profiler.record_function``
+  scopes in epc.losses), and their backward;
+- the four epc_ops operators (profiler self time of ``epc::*`` forward and
+  backward kernels, wherever they run: in the losses and inside PWC-Net);
+- the optimizer step; and the peak resident memory of the process.
+
+Each (size, precision) runs in its own subprocess so that the peak memory is
+its own. The step time reported is the median over repeats of the uncut step
+(what ``epc.train`` runs); the parts are medians of the cut step.
+
+    python -m epc.bench step                         # 128x416 and 256x832, batch 4, fp32 and bf16
+    python -m epc.bench step --sizes 128x416 --precisions fp32 bf16 --repeats 5
+    python -m epc.bench step --json results.json
+"""
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+
+STAGES = {"1": "1_depth_motion", "2": "2_flow", "3a": "3a_depth_round1", "3b": "3b_flow_round1"}
+OPERATORS = ("warp", "splat", "cost_volume", "rigid_flow")
+
+
+def make_config(height, width, precision, width_multiplier):
+    from . import config as cfg
+
+    config = cfg.preset("kitti-mono")
+    config.data.height, config.data.width, config.precision = height, width, precision
+    m = config.model
+    m.depth_width = m.motion_width = m.flow_width = width_multiplier
+    return config
+
+
+def make_batch(config, seed=0):
+    """A batch of the synthetic world's layout with random images (timing does not depend on content)."""
+    from .data.synthetic import intrinsics
+
+    g = torch.Generator().manual_seed(seed)
+    B, H, W = config.data.batch_size, config.data.height, config.data.width
+    K = torch.as_tensor(intrinsics(H, W), dtype=torch.float32)
+    return {"target": torch.rand(B, 3, H, W, generator=g), "sources": torch.rand(B, 2, 3, H, W, generator=g),
+            "K": K.expand(B, 3, 3).contiguous()}
+
+
+def _timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t
+
+
+def _cut(tensors):
+    """Leaf copies of network outputs (nested lists), so the loss backward stops at them."""
+    if tensors is None:
+        return None
+    if isinstance(tensors, list):
+        return [_cut(t) for t in tensors]
+    return tensors.detach().requires_grad_(tensors.requires_grad)
+
+
+def _pairs(outputs, leaves):
+    if outputs is None:
+        return []
+    if isinstance(outputs, list):
+        return [p for o, l in zip(outputs, leaves) for p in _pairs(o, l)]
+    return [(outputs, leaves.grad)] if leaves.grad is not None else []
+
+
+def _network_backward(outputs, leaves):
+    pairs = _pairs(outputs, leaves)
+    if pairs:
+        torch.autograd.backward([o for o, _ in pairs], [g for _, g in pairs])
+
+
+def cut_step(nets, batch, stage, config, optimizer):
+    """One step with the graph cut between networks and losses; returns {part: seconds}."""
+    from . import train as tr
+
+    weights = tr.stage_weights(stage, config)
+    need_depth, need_flow = tr.needed_networks(weights)
+    t = {}
+    optimizer.zero_grad(set_to_none=True)
+    disp_t = disp_s = poses = flows_ts = flows_st = None
+    if need_depth:
+        (disp_t, disp_s), t["depth_net.forward"] = _timed(lambda: tr.run_depth(nets, batch, stage, config))
+        poses, t["motion_net.forward"] = _timed(lambda: tr.run_motion(nets, batch, stage, config))
+    if need_flow:
+        (flows_ts, flows_st), t["flow_net.forward"] = _timed(lambda: tr.run_flow(nets, batch, stage, config))
+    leaves = [_cut(x) for x in (disp_t, disp_s, poses, flows_ts, flows_st)]
+    (total, _), t["losses.forward"] = _timed(lambda: tr.stage_losses(batch, stage, config, weights, *leaves))
+    _, t["losses.backward"] = _timed(total.backward)
+    if stage.train == "depth_motion":
+        _, t["depth_net.backward"] = _timed(lambda: _network_backward([disp_t, disp_s], [leaves[0], leaves[1]]))
+        _, t["motion_net.backward"] = _timed(lambda: _network_backward(poses, leaves[2]))
+    else:
+        _, t["flow_net.backward"] = _timed(lambda: _network_backward([flows_ts, flows_st], [leaves[3], leaves[4]]))
+    _, t["optimizer"] = _timed(optimizer.step)
+    return t
+
+
+def full_step(nets, batch, stage, config, optimizer):
+    from . import train as tr
+
+    optimizer.zero_grad(set_to_none=True)
+    total, _ = tr.forward_losses(nets, batch, stage, config)
+    total.backward()
+    optimizer.step()
+
+
+def _operator_of(event_name):
+    """The epc_ops operator a profiler event belongs to, or None. The forward kernel shows up as
+    'GeneratedBackwardFor_epc_<op>_default' (the autograd wrapper's redispatch), the backward as
+    'epc::<op>_backward' plus its autograd node."""
+    for op in OPERATORS:
+        if event_name.startswith((f"epc::{op}", f"GeneratedBackwardFor_epc_{op}_")):
+            return op
+    return None
+
+
+def profile_scopes(nets, batch, stage, config, optimizer):
+    """Seconds per profiler scope of one full step: epc::* operators and the loss scopes."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        full_step(nets, batch, stage, config, optimizer)
+    out = {}
+    for event in prof.key_averages():
+        name = event.key
+        op = _operator_of(name)
+        if op is not None:
+            key = f"op.{op}.{'backward' if 'ackward' in name.replace('GeneratedBackwardFor', '') else 'forward'}"
+            out[key] = out.get(key, 0.0) + event.self_cpu_time_total / 1e6
+        elif name.startswith("loss.") or name == "hmp":
+            out[f"losses.{name}"] = event.cpu_time_total / 1e6   # forward only: the scopes do not cover autograd
+    return out
+
+
+def bench_one(height, width, precision, stages, repeats, width_multiplier, threads):
+    """All stages at one size and precision, in this process. Returns a JSON-able dict."""
+    from . import train as tr
+
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    config = make_config(height, width, precision, width_multiplier)
+    nets = tr.build_networks(config)
+    batch = make_batch(config)
+    by_name = {s.name: s for s in config.stages}
+    result = {"size": f"{height}x{width}", "precision": precision, "batch": config.data.batch_size,
+              "threads": torch.get_num_threads(), "width": width_multiplier, "stages": {}}
+    for key in stages:
+        stage = by_name[STAGES[key]]
+        trainable = ["depth", "motion"] if stage.train == "depth_motion" else ["flow"]
+        for name, net in nets.items():
+            net.train(name in trainable)
+            for p in net.parameters():
+                p.requires_grad_(name in trainable)
+        optimizer = torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=1e-12)
+        full_step(nets, batch, stage, config, optimizer)                 # warm-up (oneDNN primitives, pages)
+        steps = [_timed(lambda: full_step(nets, batch, stage, config, optimizer))[1] for _ in range(repeats)]
+        parts = [cut_step(nets, batch, stage, config, optimizer) for _ in range(repeats)]
+        scopes = [profile_scopes(nets, batch, stage, config, optimizer) for _ in range(max(1, repeats // 2))]
+        median = {k: statistics.median(p.get(k, 0.0) for p in parts) for k in parts[0]}
+        median.update({k: statistics.median(s.get(k, 0.0) for s in scopes) for k in sorted(set().union(*scopes))})
+        ops = sum(v for k, v in median.items() if k.startswith("op."))
+        step = statistics.median(steps)
+        result["stages"][key] = {"step": step, "parts": median, "operators": ops, "operators_share": ops / step}
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return result
+
+
+def print_result(r):
+    print(f"\n{r['size']}  {r['precision']}  batch {r['batch']}  width x{r['width']}  {r['threads']} threads  "
+          f"peak RSS {r['peak_rss_mb']:.0f} MB")
+    for key, s in r["stages"].items():
+        print(f"  stage {key:<3} step {s['step'] * 1e3:9.1f} ms   operators {s['operators'] * 1e3:7.1f} ms "
+              f"({100 * s['operators_share']:.1f}% of the step)")
+        for part, seconds in s["parts"].items():
+            print(f"      {part:<32}{seconds * 1e3:9.1f} ms")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("what", choices=["step"], help="what to benchmark (step: one training step per stage)")
+    parser.add_argument("--sizes", nargs="+", default=["128x416", "256x832"], help="HxW, multiples of 64")
+    parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    parser.add_argument("--stages", nargs="+", default=list(STAGES), choices=list(STAGES))
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--width", type=float, default=1.0, help="channel multiplier of all three networks")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--json", help="also write the results to this file")
+    parser.add_argument("--in-process", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    sizes = []
+    for s in args.sizes:
+        try:
+            h, w = (int(v) for v in s.lower().split("x"))
+        except ValueError:
+            parser.error(f"--sizes: expected HxW such as 128x416, got {s!r}")
+        if h % 64 or w % 64:
+            parser.error(f"--sizes: {s}: height and width must be multiples of 64 (PWC-Net's 6 levels)")
+        sizes.append((h, w))
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
+    results = []
+    for h, w in sizes:
+        for precision in args.precisions:
+            if args.in_process:
+                r = bench_one(h, w, precision, args.stages, args.repeats, args.width, args.threads)
+            else:   # a subprocess per configuration: its peak memory is its own
+                cmd = [sys.executable, "-m", "epc.bench", "step", "--in-process", "--sizes", f"{h}x{w}",
+                       "--precisions", precision, "--stages", *args.stages, "--repeats", str(args.repeats),
+                       "--width", str(args.width), "--json", "/dev/stdout"]
+                if args.threads:
+                    cmd += ["--threads", str(args.threads)]
+                out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+                r = json.loads(out.strip().splitlines()[-1])[0]
+            results.append(r)
+            if not (args.in_process and args.json == "/dev/stdout"):
+                print_result(r)
+    if len(args.precisions) > 1 and "fp32" in args.precisions and not args.in_process:
+        print("\nspeed-up of bf16 over fp32 (step time)")
+        for h, w in sizes:
+            fp32 = next(r for r in results if r["size"] == f"{h}x{w}" and r["precision"] == "fp32")
+            bf16 = next(r for r in results if r["size"] == f"{h}x{w}" and r["precision"] == "bf16")
+            print(f"  {h}x{w}: " + "  ".join(f"stage {k} {fp32['stages'][k]['step'] / bf16['stages'][k]['step']:.2f}x"
+                                               for k in args.stages))
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(json.dumps(results) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
