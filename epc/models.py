@@ -213,6 +213,12 @@ class OptFlowNet(nn.Module):
             cin = scaled(c, width)
         layers.append(nn.Conv2d(cin, 2, 3, 1, 1))
         self.context = nn.Sequential(*layers)
+        # Zero flow at initialisation: with default init every level's random flow increment is
+        # doubled by each upsampling, so an untrained PWC-Net starts worse than zero flow (synthetic
+        # default run: EPE 9.6 vs 7.2). The heads still get gradients (their inputs are not zero).
+        for head in [d.flow for d in self.decoders] + [self.context[-1]]:
+            nn.init.zeros_(head.weight)
+            nn.init.zeros_(head.bias)
 
     def features(self, image):
         check_input_size("OptFlowNet", image)

@@ -42,8 +42,12 @@ def test_motionnet_outputs_small_poses_per_source():
 
 def test_optflownet_scales_pixels_and_shared_pyramids():
     net = OptFlowNet(width=0.25).eval()
+    with torch.no_grad():   # non-zero flow heads (they start at zero), so the outputs differ
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
     a, b = torch.rand(1, 3, 64, 128), torch.rand(1, 3, 64, 128)
     flows = net(a, b)
+    assert all(f.abs().max() > 0 for f in flows)
     assert [tuple(f.shape) for f in flows] == [(1, 2, 64 >> s, 128 >> s) for s in range(4)]
     forward, backward = net.forward_both(a, b)
     for x, y in zip(forward + backward, flows + net(b, a)):
@@ -76,3 +80,14 @@ def test_upsample_flow_rescales_vectors():
     flow = torch.ones(1, 2, 4, 6)
     up = models.upsample_flow(flow, (8, 24))
     assert torch.allclose(up[:, 0], torch.full((1, 8, 24), 4.0)) and torch.allclose(up[:, 1], torch.full((1, 8, 24), 2.0))
+
+
+def test_untrained_optflownet_predicts_zero_flow_and_its_heads_learn():
+    torch.manual_seed(0)
+    net = OptFlowNet(width=0.25)
+    a, b = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    flows = net(a, b)
+    assert all(float(f.abs().max()) == 0.0 for f in flows)
+    sum(((f - 1.0) ** 2).mean() for f in flows).backward()
+    assert float(net.decoders[-1].flow.weight.grad.abs().max()) > 0
+    assert float(net.context[-1].weight.grad.abs().max()) > 0
