@@ -66,6 +66,7 @@ class TrainConfig:
     stages: List[StageConfig] = field(default_factory=lambda: algorithm1(600, 400, 70, 70, lr_round=1e-4))
     seed: int = 0
     precision: str = "fp32"
+    channels_last: bool = True         # networks and their inputs in channels-last (NHWC) memory format
     threads: Optional[int] = None      # torch threads (default: torch's choice)
     checkpoint_every: int = 100        # steps; also at every stage end
     log_every: int = 10

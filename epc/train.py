@@ -45,7 +45,11 @@ def build_networks(config):
     m = config.model
     depth = DepthNet(m.depth_width, m.max_disp, m.min_disp, batch_norm=config.data.stereo,
                      outputs=2 if config.data.stereo else 1)
-    return {"depth": depth, "motion": MotionNet(m.motion_width), "flow": OptFlowNet(m.flow_width)}
+    nets = {"depth": depth, "motion": MotionNet(m.motion_width), "flow": OptFlowNet(m.flow_width)}
+    if config.channels_last:   # oneDNN's native layout: no reorders around every convolution
+        for net in nets.values():
+            net.to(memory_format=torch.channels_last)
+    return nets
 
 
 def build_datasets(config):
@@ -88,6 +92,10 @@ def stage_weights(stage, config):
     return weights
 
 
+def _layout(x, config):
+    return x.contiguous(memory_format=torch.channels_last) if config.channels_last else x
+
+
 def _autocast(config):
     # bf16: the networks run under CPU autocast; geometry and losses stay in float32.
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16")
@@ -99,7 +107,7 @@ def run_depth(nets, batch, stage, config):
     target, sources = batch["target"], batch["sources"]
     B = target.shape[0]
     with torch.set_grad_enabled(stage.train == "depth_motion"), _autocast(config):
-        disps = [d.float() for d in nets["depth"](torch.cat([target, sources[:, 0], sources[:, 1]]))]
+        disps = [d.float() for d in nets["depth"](_layout(torch.cat([target, sources[:, 0], sources[:, 1]]), config))]
     return [d[:B] for d in disps], [[d[B:2 * B] for d in disps], [d[2 * B:] for d in disps]]
 
 
@@ -107,7 +115,7 @@ def run_motion(nets, batch, stage, config):
     """T_{t->s} (B, 4, 4) for both sources, from one MotionNet call."""
     target, sources = batch["target"], batch["sources"]
     with torch.set_grad_enabled(stage.train == "depth_motion"), _autocast(config):
-        vec = nets["motion"](torch.cat([target, sources[:, 0], sources[:, 1]], 1))
+        vec = nets["motion"](_layout(torch.cat([target, sources[:, 0], sources[:, 1]], 1), config))
     return [pose_vec_to_mat(vec[:, k].float()) for k in range(2)]
 
 
@@ -117,8 +125,8 @@ def run_flow(nets, batch, stage, config):
     target, sources = batch["target"], batch["sources"]
     B = target.shape[0]
     with torch.set_grad_enabled(stage.train == "flow"), _autocast(config):
-        forward, backward = nets["flow"](torch.cat([target, target]), torch.cat([sources[:, 0], sources[:, 1]]),
-                                         both_directions=True)
+        forward, backward = nets["flow"](_layout(torch.cat([target, target]), config),
+                                         _layout(torch.cat([sources[:, 0], sources[:, 1]]), config), both_directions=True)
     forward, backward = [f.float() for f in forward], [f.float() for f in backward]
     return [[f[:B] for f in forward], [f[B:] for f in forward]], [[f[:B] for f in backward], [f[B:] for f in backward]]
 
