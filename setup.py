@@ -2,6 +2,8 @@
 
 Environment variables:
   EPC_PORTABLE=1   no -march=native (for a binary that must run on other CPUs)
+  EPC_SANITIZE=1   AddressSanitizer + UndefinedBehaviorSanitizer build (-O1 -g), for
+                   .ci/sanitize; it needs the ASan runtime preloaded (README, "Hardening")
   EIGEN_INCLUDE_DIR  where Eigen lives, if not /usr/include/eigen3
 """
 import glob
@@ -36,12 +38,30 @@ def find_eigen():
     )
 
 
+# Every check aborts at the first report (no recovery), so a report is a failed run.
+# float-cast-overflow is not part of "undefined" in GCC; the kernels convert sample
+# coordinates to int and must keep them in range. -fno-wrapv undoes Python's -fwrapv, which
+# would define signed overflow and so switch its check off; -UNDEBUG and
+# _GLIBCXX_ASSERTIONS turn on Eigen's and libstdc++'s bounds assertions. (GCC 12 warns
+# -Wmaybe-uninitialized inside its own AVX-512 headers at -O1: a false positive.)
+SANITIZE_FLAGS = ["-fsanitize=address,undefined,float-cast-overflow", "-fno-sanitize-recover=all",
+                  "-fno-omit-frame-pointer", "-g"]
+SANITIZE_COMPILE_ONLY = ["-O1", "-fno-wrapv", "-UNDEBUG", "-D_GLIBCXX_ASSERTIONS", "-Wno-maybe-uninitialized"]
+
+
 def compile_flags():
+    """(compile flags, link flags)."""
     # -fopenmp: at::parallel_for is inline OpenMP code; without it every kernel runs on one thread.
-    flags = ["-O3", "-fopenmp", "-fno-math-errno", "-Wall", "-Wno-psabi"]
+    flags = ["-fopenmp", "-fno-math-errno", "-Wall", "-Wno-psabi"]
+    link = ["-fopenmp"]
+    if os.environ.get("EPC_SANITIZE") == "1":
+        flags += SANITIZE_COMPILE_ONLY + SANITIZE_FLAGS   # -O1: readable stacks, fast enough for tests
+        link += SANITIZE_FLAGS
+    else:
+        flags.append("-O3")
     if os.environ.get("EPC_PORTABLE") != "1":
         flags.append("-march=native")
-    return flags, ["-fopenmp"]
+    return flags, link
 
 
 class BuildAndCopyInPlace(BuildExtension):
@@ -49,11 +69,14 @@ class BuildAndCopyInPlace(BuildExtension):
 
     Without it, `python -m epc.train` run from a checkout would import the
     checkout's epc_ops/ (the current directory comes first on sys.path),
-    which has no compiled library, instead of the installed one.
+    which has no compiled library, instead of the installed one. A sanitized
+    build (EPC_SANITIZE=1) is never copied: it stays where --build-lib puts it.
     """
 
     def run(self):
         super().run()
+        if os.environ.get("EPC_SANITIZE") == "1":
+            return  # a sanitized library loads only with the ASan runtime preloaded: keep it out of the tree
         for ext in self.extensions:
             built = self.get_ext_fullpath(ext.name)
             target = os.path.join(HERE, *ext.name.split(".")[:-1], os.path.basename(built))
