@@ -44,7 +44,6 @@ class OpSpec:
     extra: tuple = ()            # trailing non-tensor args
     differentiable: tuple = (0, 1)  # indices of tensor args with gradients
     op_extra: tuple = field(default=None)  # trailing args of the raw torch.ops call
-    adversarial_arg: int = 1     # the argument that fuzzing fills with huge, NaN and inf values
 
     def call(self, *tensors):
         return self.fn(*tensors, *self.extra)
@@ -76,14 +75,13 @@ SPECS = [
            extra=("border",)),
     OpSpec("splat", epc_ops.splat, reference.splat, torch.ops.epc.splat.default, _warp_inputs),
     OpSpec("cost_volume_d4", epc_ops.cost_volume, reference.cost_volume, torch.ops.epc.cost_volume.default,
-           _cost_inputs, extra=(4,), adversarial_arg=0),
+           _cost_inputs, extra=(4,)),
     OpSpec("cost_volume_d1", epc_ops.cost_volume, reference.cost_volume, torch.ops.epc.cost_volume.default,
-           _cost_inputs, extra=(1,), adversarial_arg=0),
+           _cost_inputs, extra=(1,)),
     OpSpec("cost_volume_d5", epc_ops.cost_volume, reference.cost_volume, torch.ops.epc.cost_volume.default,
-           _cost_inputs, extra=(5,), adversarial_arg=0),
+           _cost_inputs, extra=(5,)),
     OpSpec("rigid_flow", epc_ops.rigid_flow, reference.rigid_flow, torch.ops.epc.rigid_flow.default,
-           _rigid_inputs, extra=(), differentiable=(0, 1, 2), op_extra=(reference.MIN_PROJECTED_DEPTH,),
-           adversarial_arg=0),
+           _rigid_inputs, extra=(), differentiable=(0, 1, 2), op_extra=(reference.MIN_PROJECTED_DEPTH,)),
 ]
 SPEC_IDS = [s.name for s in SPECS]
 
@@ -98,14 +96,17 @@ def differentiable_outputs(spec, result):
     return outs[:1] if spec.name.startswith("warp") else outs
 
 
-def adversarial(spec, B, C, H, W, dtype, magnitude, specials, generator):
-    """Inputs whose flow (warp, splat), f1 (cost volume) or depth (rigid flow) is scaled
-    by `magnitude` and, if `specials`, has NaN and +-inf at about a fifth of its entries."""
+def adversarial(spec, B, C, H, W, dtype, magnitude, specials, generator, target=0):
+    """Inputs whose image-like (B, *, H, W) argument number `target` (modulo their count:
+    x or flow, values or flow, f1 or f2, the depth) is scaled by `magnitude` and, if
+    `specials`, has NaN and +-inf at about a fifth of its entries."""
     args = spec.make(B, C, H, W, dtype)
-    t = args[spec.adversarial_arg] * magnitude
+    maps = [i for i, a in enumerate(args) if a.dim() == 4]
+    index = maps[target % len(maps)]
+    t = args[index] * magnitude
     if specials:
         mask = torch.rand(t.shape, generator=generator) < 0.2
         values = torch.tensor([math.nan, math.inf, -math.inf], dtype=dtype)
         t = torch.where(mask, values[torch.randint(0, 3, t.shape, generator=generator)], t)
-    args[spec.adversarial_arg] = t
+    args[index] = t
     return args

@@ -5,7 +5,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import epc_ops
-from conftest import assert_close, strided_variants
+from conftest import LAYOUTS, assert_close, layout_view, strided_variants
 from op_specs import SPEC_IDS, SPECS, adversarial, differentiable_outputs, outputs
 
 DTYPES = [torch.float32, torch.float64]
@@ -136,42 +136,86 @@ def test_other_devices_take_the_reference_path(spec):
         assert got.device.type == "meta" and got.shape == want.shape
 
 
-def _assert_agrees_where_reference_finite(got, want, truth):
+def _finite_scale(tensors):
+    """The largest finite magnitude among `tensors` (0 if none)."""
+    return max([float(t[torch.isfinite(t)].abs().max()) for t in tensors if torch.isfinite(t).any()], default=0.0)
+
+
+def _assert_agrees_where_reference_finite(got, want, truth, scale=0.0):
     """Where the reference `want` (same dtype) is finite, `got` is finite and close to
     `truth` (the reference evaluated in float64), norm-wise: huge inputs make sums
-    cancel, and then only an error relative to the tensor's magnitude is meaningful."""
+    cancel, and then only an error relative to the tensor's magnitude is meaningful.
+    An exact 0 is also right where `truth` is below 1e-12 of `scale`, the magnitude of the
+    terms the result is a sum of: there the exact value is 0 and `truth` is the rounding noise
+    of the reference's sum (the flow gradient of a constant, e.g. expanded, image: our kernels
+    subtract equal values, the reference adds up products of the image and the output
+    gradient)."""
     finite = torch.isfinite(want)
     assert got.shape == want.shape
     assert torch.isfinite(got[finite]).all()
     got, truth = got[finite].double(), truth[finite]
     if truth.numel():
         tol = 10 * {torch.float32: 1e-5, torch.float64: 1e-10}[want.dtype]
-        bound = tol * (truth.abs() + truth.abs().max())
-        assert ((got - truth).abs() <= bound).all(), float(((got - truth).abs() - bound).max())
+        ok = (got - truth).abs() <= tol * (truth.abs() + truth.abs().max())
+        ok |= (got == 0) & (truth.abs() <= 1e-12 * scale)
+        assert ok.all(), (got[~ok][:5].tolist(), truth[~ok][:5].tolist())
+
+
+def _fuzz_backward(spec, fn, bases, view_of, seeds):
+    """Gradients with respect to the bases of the strided views (None where not needed)."""
+    leaves = [b.detach().clone().requires_grad_(i in spec.differentiable) for i, b in enumerate(bases)]
+    outs = differentiable_outputs(spec, fn(*[v(leaf) for v, leaf in zip(view_of, leaves)]))
+    return torch.autograd.grad(outs, [leaves[i] for i in spec.differentiable], seeds, allow_unused=True)
+
+
+def _output_gradient(out, layout, generator):
+    """The gradient arriving from autograd: dense random, a stride-0 scalar as from
+    out.sum(), or random values stored transposed."""
+    if layout == "expanded":
+        return torch.randn((), dtype=out.dtype, generator=generator).expand(out.shape)
+    if layout == "transposed":
+        return torch.randn(out.transpose(-1, -2).shape, dtype=out.dtype, generator=generator).transpose(-1, -2)
+    return torch.randn(out.shape, dtype=out.dtype, generator=generator)
 
 
 @parametrize_specs
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
-    B=st.integers(1, 3), C=st.integers(1, 4), H=st.integers(1, 9), W=st.integers(1, 20),
+    B=st.integers(0, 3), C=st.integers(0, 4), H=st.integers(0, 9), W=st.integers(0, 20),
     dtype=st.sampled_from(DTYPES),
     magnitude=st.sampled_from([0.0, 1e-30, 0.5, 3.0, 40.0, 1e6, 1e30]),
     specials=st.booleans(),
-    layout=st.sampled_from(["contiguous", "channels_last", "transposed", "sliced"]),
+    target=st.integers(0, 1),
+    layouts=st.lists(st.sampled_from(LAYOUTS), min_size=3, max_size=3),
+    grad_layout=st.sampled_from(["dense", "expanded", "transposed"]),
     seed=st.integers(0, 2**31 - 1),
 )
-def test_fuzz_against_reference(spec, B, C, H, W, dtype, magnitude, specials, layout, seed):
+def test_fuzz_against_reference(spec, B, C, H, W, dtype, magnitude, specials, target, layouts, grad_layout,
+                                seed):
+    """Random shapes (0 and 1 included), memory layouts of every input (permuted, sliced,
+    expanded, overlapping), both dtypes, huge / tiny / NaN / inf values in one of the image-like
+    inputs, and output gradients as autograd delivers them: forward and backward agree with
+    the reference wherever it is finite (and are finite there)."""
     generator = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    args = adversarial(spec, B, C, H, W, dtype, magnitude, specials, generator)
-    if layout != "contiguous":
-        args = [dict(strided_variants(a))[layout] if a.dim() == 4 else a for a in args]
-    args64 = [a.double() for a in args]
-    for got, want, truth in zip(outputs(spec.call(*args)), outputs(spec.call_ref(*args)),
-                                outputs(spec.call_ref(*args64))):
-        _assert_agrees_where_reference_finite(got, want, truth)
-    _, grads, seeds = _grads(spec, spec.call, args)
-    _, ref_grads, _ = _grads(spec, spec.call_ref, args, seeds)
-    _, truth_grads, _ = _grads(spec, spec.call_ref, args64, [g.double() for g in seeds])
+    args = adversarial(spec, B, C, H, W, dtype, magnitude, specials, generator, target)
+    # Image-like (B, *, H, W) inputs take any layout; K and T (B, 3|4, 4) keep their values
+    # (the reference inverts K), so they are only re-ordered, sliced or batch-expanded.
+    bases, view_of = zip(*[layout_view(a, layout, generator, free_values=a.dim() == 4)
+                           for a, layout in zip(args, layouts)])
+    views = [v(b) for v, b in zip(view_of, bases)]
+    views64 = [v(b.double()) for v, b in zip(view_of, bases)]
+    truths = outputs(spec.call_ref(*views64))
+    for got, want, truth in zip(outputs(spec.call(*views)), outputs(spec.call_ref(*views)), truths):
+        _assert_agrees_where_reference_finite(got, want, truth, _finite_scale(truths))
+    seeds = [_output_gradient(o, grad_layout, generator)
+             for o in differentiable_outputs(spec, spec.call(*views))]
+    grads = _fuzz_backward(spec, spec.call, bases, view_of, seeds)
+    ref_grads = _fuzz_backward(spec, spec.call_ref, bases, view_of, seeds)
+    truth_grads = _fuzz_backward(spec, spec.call_ref, [b.double() for b in bases], view_of,
+                                 [g.double() for g in seeds])
+    # Gradient terms: an output gradient times an input value, about (output x output gradient).
+    scale = max(_finite_scale(truths) * _finite_scale(seeds),
+                _finite_scale([g for g in truth_grads if g is not None]))
     for got, want, truth in zip(grads, ref_grads, truth_grads):
-        _assert_agrees_where_reference_finite(got, want, truth)
+        _assert_agrees_where_reference_finite(got, want, truth, scale)
