@@ -3,12 +3,15 @@ command-line overrides (``--set section.field=value``), validated before any
 work starts. The whole configuration is saved next to every checkpoint."""
 import dataclasses
 import json
+import math
 import os
+import typing
 from dataclasses import dataclass, field
 from typing import List, Optional
 
 STAGE_KINDS = ("depth_motion", "flow")
 PRECISIONS = ("fp32", "bf16")
+MAX_PIXELS = 2**31 - 1   # the C++ operators index an image plane with 32-bit integers
 
 
 @dataclass
@@ -97,6 +100,8 @@ def to_dict(config):
 
 def from_dict(data):
     """TrainConfig from a (possibly partial) nested dict, e.g. a YAML or JSON file."""
+    if not isinstance(data, dict):
+        raise ValueError(f"config: expected a mapping of sections (data, model, stages, ...), got {data!r:.60}")
     data = dict(data)
     unknown = set(data) - {f.name for f in dataclasses.fields(TrainConfig)}
     if unknown:
@@ -112,6 +117,8 @@ def from_dict(data):
         elif f.name == "model":
             value = _sub(ModelConfig, value, "model")
         elif f.name == "stages":
+            if not isinstance(value, list):
+                raise ValueError(f"config: stages must be a list of stages, got {value!r:.60}")
             value = [_sub(StageConfig, s, f"stages[{k}]") for k, s in enumerate(value)]
         kwargs[f.name] = value
     return dataclasses.replace(base, **kwargs)
@@ -120,19 +127,70 @@ def from_dict(data):
 def _sub(cls, value, where):
     if dataclasses.is_dataclass(value):
         return value
+    if not isinstance(value, dict):
+        raise ValueError(f"config: {where} must be a mapping of its fields, got {value!r:.60}")
     unknown = set(value) - {f.name for f in dataclasses.fields(cls)}
     if unknown:
         raise ValueError(f"config: unknown keys {sorted(unknown)} in {where}")
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [n for n in required if n not in value]
+    if missing:
+        raise ValueError(f"config: {where} lacks {missing} (it needs {required})")
     return cls(**value)
 
 
+def flatten(config):
+    """{dotted key: value} of every field, e.g. 'data.height', 'stages.0.name'."""
+    flat = {}
+
+    def walk(value, key):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{key}.{k}" if key else k)
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            for k, v in enumerate(value):
+                walk(v, f"{key}.{k}")
+        else:
+            flat[key] = value
+
+    walk(to_dict(config), "")
+    return flat
+
+
+def differences(a, b, selected=lambda key: True):
+    """[(key, repr in a, repr in b)] of the selected keys whose values differ ('absent' where a
+    key exists on one side only, e.g. a stage more)."""
+    fa, fb = flatten(a), flatten(b)
+    absent = object()
+    out = []
+    for k in list(fa) + [k for k in fb if k not in fa]:
+        va, vb = fa.get(k, absent), fb.get(k, absent)
+        if selected(k) and (va is absent or vb is absent or va != vb):
+            out.append((k, "absent" if va is absent else repr(va), "absent" if vb is absent else repr(vb)))
+    return out
+
+
 def load(path):
-    """A YAML (.yaml, .yml) or JSON file."""
+    """A YAML (.yaml, .yml) or JSON file; ValueError naming the file when it is not a usable
+    configuration."""
     with open(path) as f:
+        text = f.read()
+    try:
         if path.endswith((".yaml", ".yml")):
             import yaml
-            return from_dict(yaml.safe_load(f) or {})
-        return from_dict(json.load(f))
+            try:
+                data = yaml.safe_load(text)
+            except yaml.YAMLError as e:
+                raise ValueError(f"not valid YAML ({e})") from None
+            return from_dict(data or {})
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"not valid JSON ({e})") from None
+        return from_dict(data)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
 
 
 def save(config, path):
@@ -143,8 +201,9 @@ def save(config, path):
 
 
 def apply_override(config, assignment):
-    """'data.height=96', 'stages.0.steps=50', 'precision=bf16': the value is parsed as JSON
-    when it can be (numbers, booleans, lists, null), else kept as a string."""
+    """'data.height=96', 'stages.0.steps=50', 'stages.2_flow.lr=1e-4' (a stage by index or by
+    name), 'precision=bf16': the value is parsed as JSON when it can be (numbers, booleans,
+    lists, null), else kept as a string; validate() then checks its type and range."""
     if "=" not in assignment:
         raise ValueError(f"--set expects key=value, got {assignment!r}")
     key, raw = assignment.split("=", 1)
@@ -153,26 +212,83 @@ def apply_override(config, assignment):
     except json.JSONDecodeError:
         value = raw
     target, parts = config, key.split(".")
-    for part in parts[:-1]:
-        target = target[int(part)] if isinstance(target, list) else getattr(target, part, None)
-        if target is None:
+    for depth, part in enumerate(parts):
+        last = depth == len(parts) - 1
+        if isinstance(target, list):
+            index = _list_index(target, part, key)
+            if last:
+                target[index] = value
+            else:
+                target = target[index]
+        elif dataclasses.is_dataclass(target) and part in {f.name for f in dataclasses.fields(target)}:
+            if last:
+                setattr(target, part, value)
+            else:
+                target = getattr(target, part)
+        else:
             raise ValueError(f"--set: unknown key {key!r}")
-    last = parts[-1]
-    if isinstance(target, list):
-        target[int(last)] = value
-    elif dataclasses.is_dataclass(target) and last in {f.name for f in dataclasses.fields(target)}:
-        setattr(target, last, value)
-    else:
-        raise ValueError(f"--set: unknown key {key!r}")
     return config
+
+
+def _list_index(items, part, key):
+    """The index that `part` names in a list: a number in range or, for the stages, a name."""
+    names = [s.name for s in items if isinstance(s, StageConfig)]
+    if part.isdigit() and int(part) < len(items):
+        return int(part)
+    if part in names:
+        return names.index(part)
+    if names:
+        listed = ", ".join(f"{i} = {n!r}" for i, n in enumerate(names))
+        raise ValueError(f"--set {key!r}: no stage {part!r}; the stages are {listed}")
+    raise ValueError(f"--set {key!r}: {part!r} is not an index of this list of {len(items)}")
+
+
+def _has_type(value, hint):
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union:
+        return any(_has_type(value, a) for a in args)
+    if origin is list:
+        return isinstance(value, list) and all(_has_type(v, args[0]) for v in value)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _type_name(hint):
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union:
+        return " or ".join(_type_name(a) for a in args)
+    if origin is list:
+        return f"a list of {_type_name(args[0])}"
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string",
+            type(None): "null"}.get(hint, hint.__name__)
+
+
+def check_types(obj, where=""):
+    """Every field of a (nested) configuration has its declared type: a --set value or a YAML
+    file could give data.height = "abc" or a stage's lr = [1]."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value, name = getattr(obj, f.name), f"{where}{f.name}"
+        if not _has_type(value, hints[f.name]):
+            raise ValueError(f"config: {name} must be {_type_name(hints[f.name])}, got {value!r}")
+        for k, item in enumerate(value if isinstance(value, list) else [value]):
+            if dataclasses.is_dataclass(item):
+                check_types(item, f"{name}.{k}." if isinstance(value, list) else f"{name}.")
 
 
 def validate(config):
     """Raises ValueError with a clear message for a configuration that cannot run."""
-    d = config.data
+    check_types(config)
+    d, m = config.data, config.model
     if d.height % 8 or d.width % 8 or d.height < 32 or d.width < 32:
         raise ValueError(f"config: data.height and data.width must be multiples of 8 and at least 32 "
                          f"(four output scales of a 7-level DispNet), got {d.height} x {d.width}")
+    if d.height * d.width > MAX_PIXELS:
+        raise ValueError(f"config: data.height x data.width = {d.height * d.width} pixels is more than the "
+                         f"operators' 32-bit pixel indices allow ({MAX_PIXELS})")
     if d.batch_size < 1:
         raise ValueError(f"config: data.batch_size must be >= 1, got {d.batch_size}")
     if d.source not in ("synthetic", "kitti"):
@@ -182,6 +298,11 @@ def validate(config):
     if d.source == "synthetic" and (d.train_sequences < 1 or d.test_sequences < 1 or d.frames_per_sequence < 5):
         raise ValueError("config: synthetic data needs train_sequences >= 1, test_sequences >= 1 and "
                          "frames_per_sequence >= 5 (5-frame odometry snippets)")
+    for name in ("depth_width", "motion_width", "flow_width", "max_disp"):
+        if not _positive(getattr(m, name)):
+            raise ValueError(f"config: model.{name} must be a finite number > 0, got {getattr(m, name)}")
+    if not (math.isfinite(m.min_disp) and m.min_disp >= 0):
+        raise ValueError(f"config: model.min_disp must be a finite number >= 0, got {m.min_disp}")
     if config.precision not in PRECISIONS:
         raise ValueError(f"config: precision must be one of {PRECISIONS}, got {config.precision!r}")
     if not config.stages:
@@ -192,12 +313,22 @@ def validate(config):
     for s in config.stages:
         if s.train not in STAGE_KINDS:
             raise ValueError(f"config: stage {s.name!r}: train must be one of {STAGE_KINDS}, got {s.train!r}")
-        if len(s.lambdas) != 7:
-            raise ValueError(f"config: stage {s.name!r}: lambdas must be 7 numbers [dvs, fvs, ds, fs, dc, mc, fc]")
-        if not s.lr > 0:
-            raise ValueError(f"config: stage {s.name!r}: learning rate must be > 0, got {s.lr}")
-        if s.steps < 0 or s.alpha_s < 0:
-            raise ValueError(f"config: stage {s.name!r}: steps and alpha_s must be >= 0")
-    if config.checkpoint_every < 1 or config.log_every < 1:
-        raise ValueError("config: checkpoint_every and log_every must be >= 1")
+        if len(s.lambdas) != 7 or not all(math.isfinite(v) and v >= 0 for v in s.lambdas):
+            raise ValueError(f"config: stage {s.name!r}: lambdas must be 7 finite numbers >= 0 "
+                             f"[dvs, fvs, ds, fs, dc, mc, fc], got {s.lambdas}")
+        if not _positive(s.lr):
+            raise ValueError(f"config: stage {s.name!r}: learning rate must be > 0 (and finite), got {s.lr}")
+        if s.steps < 0 or not (math.isfinite(s.alpha_s) and s.alpha_s >= 0):
+            raise ValueError(f"config: stage {s.name!r}: steps and alpha_s must be >= 0, got {s.steps} and {s.alpha_s}")
+    if len(config.stereo_weights) != 3 or not all(math.isfinite(v) and v >= 0 for v in config.stereo_weights):
+        raise ValueError(f"config: stereo_weights must be 3 finite numbers >= 0 [cvs, cs, left-right], "
+                         f"got {config.stereo_weights}")
+    for name in ("checkpoint_every", "log_every", "image_every", "threads", "eval_batches"):
+        value = getattr(config, name)
+        if value is not None and value < 1:
+            raise ValueError(f"config: {name} must be >= 1, got {value}")
     return config
+
+
+def _positive(value):
+    return math.isfinite(value) and value > 0

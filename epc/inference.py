@@ -16,13 +16,7 @@ def load(path, size=None, device="cpu"):
     naming the file when it is missing or no compatible checkpoint."""
     from .train import load_run
 
-    try:
-        config, nets = load_run(path)
-    except (FileNotFoundError, ValueError):
-        raise
-    except Exception as e:  # torch.load of a file that is no checkpoint: pickle / zip errors
-        msg = str(e).splitlines()[0] if str(e) else ""
-        raise ValueError(f"{path}: cannot be read as a checkpoint of epc.train ({type(e).__name__}: {msg})") from None
+    config, nets = load_run(path)
     return config, Networks(nets, size or (config.data.height, config.data.width), device)
 
 

@@ -337,11 +337,8 @@ def main(argv=None):
     from .train import load_run   # imported here: --help stays fast
     try:
         config, nets = load_run(args.checkpoint)
-    except (FileNotFoundError, ValueError, KeyError) as error:
+    except (FileNotFoundError, ValueError) as error:
         parser.error(f"--checkpoint: {error}")
-    except Exception as error:   # torch.load of a file that is no checkpoint: pickle/zip errors
-        parser.error(f"--checkpoint {args.checkpoint}: cannot be read as a checkpoint of epc.train "
-                     f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})")
     net_size = size or (config.data.height, config.data.width)
 
     try:   # the first frame is decoded here, so an unreadable input stops before anything is written

@@ -123,6 +123,38 @@ def non_finite_gradients(nets, trainable):
             if p.grad is not None and not torch.isfinite(p.grad).all()]
 
 
+def stage_networks(nets, stage):
+    """Puts the networks a stage trains in train mode with gradients and freezes the others;
+    returns the names of the trained ones."""
+    trainable = ["depth", "motion"] if stage.train == "depth_motion" else ["flow"]
+    for name, net in nets.items():
+        net.train(name in trainable)
+        for p in net.parameters():
+            p.requires_grad_(name in trainable)
+    return trainable
+
+
+def make_optimizer(nets, trainable, stage):
+    return torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=stage.lr, betas=(0.9, 0.999))
+
+
+def train_step(nets, wrapped, trainable, optimizer, batch, stage, config, step):
+    """One optimisation step of `stage` on `batch` (wrapped: the networks as the forward pass
+    sees them, DDP-wrapped where distributed). Returns (total, terms, bad): bad names the
+    parameters whose gradient is non-finite, in which case (bf16 only) no update was made."""
+    total, terms = forward_losses(wrapped, batch, stage, config)
+    check_finite(total, terms, stage, step)
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    bad = non_finite_gradients(nets, trainable)
+    if bad and config.precision != "bf16":
+        raise NonFiniteLoss(f"non-finite gradient at stage {stage.name!r}, step {step} in {bad[:3]}; "
+                            "the last good checkpoint is kept")
+    if not bad:
+        optimizer.step()
+    return total, terms, bad
+
+
 def check_finite(total, terms, stage, step):
     if torch.isfinite(total):
         return
@@ -142,13 +174,41 @@ def save_checkpoint(path, state):
     os.replace(tmp, path)
 
 
+def read_checkpoint(path):
+    """(state saved by save_checkpoint, its TrainConfig); ValueError naming the file when it is
+    not one (truncated, corrupt, some other file, a configuration this version cannot read)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # pickle / zip errors of a file that is no checkpoint
+        msg = str(e).splitlines()[0] if str(e) else ""
+        raise ValueError(f"{path}: cannot be read as a checkpoint of epc.train ({type(e).__name__}: {msg})") from None
+    missing = [k for k in ("config", "networks") if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise ValueError(f"{path}: cannot be read as a checkpoint of epc.train (it holds no {' or '.join(missing)})")
+    try:
+        return state, cfg.from_dict(state["config"])
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: the checkpoint's configuration cannot be read ({e})") from None
+
+
+def fixed_by_checkpoint(key):
+    """Whether a configuration key (config.flatten) cannot change between a checkpoint and the
+    run that resumes it: the networks' shapes (model.*; data.stereo adds DepthNet's batch norm
+    and second output) and the stage list that the saved stage index points into."""
+    parts = key.split(".")
+    return parts[0] == "model" or key == "data.stereo" or (parts[0] == "stages" and parts[-1] in ("name", "train"))
+
+
 def load_checkpoint(path, config):
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    saved = cfg.from_dict(state["config"])
-    if cfg.to_dict(saved)["model"] != cfg.to_dict(config)["model"] or saved.data.stereo != config.data.stereo:
-        raise ValueError(f"{path}: checkpoint was written by an incompatible configuration "
-                         f"(model {cfg.to_dict(saved)['model']}, stereo {saved.data.stereo}; "
-                         f"this run: model {cfg.to_dict(config)['model']}, stereo {config.data.stereo})")
+    """The checkpoint's state, refused with a ValueError listing every key that differs where the
+    checkpoint's configuration and this run's must agree."""
+    state, saved = read_checkpoint(path)
+    differences = cfg.differences(saved, config, fixed_by_checkpoint)
+    if differences:
+        raise ValueError(f"{path}: checkpoint was written by an incompatible configuration: "
+                         + "; ".join(f"{key}: checkpoint {old}, this run {new}" for key, old, new in differences))
     return state
 
 
@@ -157,8 +217,7 @@ def load_run(path):
     ckpt = os.path.join(path, CHECKPOINT) if os.path.isdir(path) else path
     if not os.path.exists(ckpt):
         raise FileNotFoundError(f"{ckpt}: no checkpoint (expected a run directory of epc.train or a checkpoint.pt)")
-    state = torch.load(ckpt, map_location="cpu", weights_only=False)
-    config = cfg.from_dict(state["config"])
+    state, config = read_checkpoint(ckpt)
     nets = build_networks(config)
     for name, net in nets.items():
         try:
@@ -238,16 +297,18 @@ def train(config, out_dir, resume=False, progress=True):
     writer_rank = rank == 0
     if config.threads:
         torch.set_num_threads(config.threads)
+    ckpt_path = os.path.join(out_dir, CHECKPOINT)
+    state = None
+    if resume:   # an unusable or incompatible checkpoint stops before any work
+        if not os.path.exists(ckpt_path):
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        state = load_checkpoint(ckpt_path, config)
     torch.manual_seed(config.seed)
     os.makedirs(out_dir, exist_ok=True)
     nets = build_networks(config)
     train_set, test_set = build_datasets(config)
-    ckpt_path = os.path.join(out_dir, CHECKPOINT)
     stage_index, step, results, optimizer_state = 0, 0, {"stages": {}}, None
-    if resume:
-        if not os.path.exists(ckpt_path):
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        state = load_checkpoint(ckpt_path, config)
+    if state is not None:
         for name, net in nets.items():
             net.load_state_dict(state["networks"][name])
         stage_index, step, results = state["stage_index"], state["step"], state["results"]
@@ -271,17 +332,12 @@ def train(config, out_dir, resume=False, progress=True):
     global_offset = sum(s.steps for s in config.stages[:stage_index])
     while stage_index < len(config.stages):
         stage = config.stages[stage_index]
-        trainable = ["depth", "motion"] if stage.train == "depth_motion" else ["flow"]
-        for name, net in nets.items():
-            net.train(name in trainable)
-            for p in net.parameters():
-                p.requires_grad_(name in trainable)
+        trainable = stage_networks(nets, stage)
         wrapped = dict(nets)
         if distributed:   # the networks this stage trains synchronise their gradients
             from torch.nn.parallel import DistributedDataParallel as DDP
             wrapped.update({n: DDP(nets[n]) for n in trainable})
-        optimizer = torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=stage.lr,
-                                     betas=(0.9, 0.999))
+        optimizer = make_optimizer(nets, trainable, stage)
         if optimizer_state is not None:
             optimizer.load_state_dict(optimizer_state)
             optimizer_state = None
@@ -290,23 +346,14 @@ def train(config, out_dir, resume=False, progress=True):
         while step < stage.steps:
             batch = collate(train_set, batch_indices(step, config.data.batch_size, len(train_set), config.seed,
                                                      stage_index, rank, world))
-            total, terms = forward_losses(wrapped, batch, stage, config)
-            check_finite(total, terms, stage, step)
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            bad = non_finite_gradients(nets, trainable)
-            if bad and config.precision != "bf16":
-                raise NonFiniteLoss(f"non-finite gradient at stage {stage.name!r}, step {step} in {bad[:3]}; "
-                                    "the last good checkpoint is kept")
+            total, terms, bad = train_step(nets, wrapped, trainable, optimizer, batch, stage, config, step)
             if bad:
-                # bf16: skip the update, as torch.amp.GradScaler does, so the weights stay finite
+                # bf16: the update was skipped, as torch.amp.GradScaler does, so the weights stay finite
                 # (seen with oneDNN's bf16 backward of the 1x1 deepest levels at tiny image sizes).
                 skipped += 1
                 if skipped > MAX_SKIPPED_STEPS:
                     raise NonFiniteLoss(f"{skipped} bf16 steps with non-finite gradients (last at stage "
                                         f"{stage.name!r}, step {step}, in {bad[:3]}); use --precision fp32")
-            else:
-                optimizer.step()
             step += 1
             term_values = {k: float(v.detach()) for k, v in terms.as_dict().items()}
             bar.update(step, float(total.detach()), term_values)

@@ -3,6 +3,7 @@ a run killed with SIGKILL resumes to the same weights, checkpoints are atomic, b
 configurations and non-finite losses stop with clear messages, and DDP runs on 2 processes."""
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -140,25 +141,83 @@ def test_non_finite_loss_stops_naming_the_term_and_step(monkeypatch, tmp_path):
     assert all(torch.isfinite(v).all() for v in state["networks"]["depth"].values())
 
 
-def test_incompatible_checkpoint_is_refused(tmp_path):
+def test_incompatible_checkpoint_is_refused_naming_what_differs(tmp_path):
     train(tiny_config(steps=1), str(tmp_path), progress=False)
     other = tiny_config(steps=1)
     other.model.depth_width = 1 / 8
-    with pytest.raises(ValueError, match="incompatible configuration"):
+    other.stages[1].name = "2_optical_flow"
+    other.checkpoint_every = 7                       # free to change: not listed
+    with pytest.raises(ValueError, match="incompatible configuration") as error:
         train(other, str(tmp_path), resume=True, progress=False)
+    message = str(error.value)
+    assert str(tmp_path / "checkpoint.pt") in message
+    assert "model.depth_width: checkpoint 0.0625, this run 0.125" in message
+    assert "stages.1.name: checkpoint '2_flow', this run '2_optical_flow'" in message
+    assert "checkpoint_every" not in message and "model.flow_width" not in message
+    fewer = tiny_config(steps=1)
+    fewer.stages = fewer.stages[:5]
+    with pytest.raises(ValueError, match="stages.5.name: checkpoint '3b_flow_round2', this run absent"):
+        train(fewer, str(tmp_path), resume=True, progress=False)
+
+
+def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
+    (tmp_path / "checkpoint.pt").write_bytes(b"PK\x03\x04 truncated zip")
+    with pytest.raises(ValueError, match=r"checkpoint\.pt: cannot be read as a checkpoint of epc\.train"):
+        train(tiny_config(steps=1), str(tmp_path), resume=True, progress=False)
+    torch.save({"weights": torch.ones(2)}, tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match="it holds no config or networks"):
+        train(tiny_config(steps=1), str(tmp_path), resume=True, progress=False)
 
 
 @pytest.mark.parametrize("setting, message", [
-    ("data.height=60", "multiples of 8"),
-    ("stages.0.lr=-0.001", "learning rate must be > 0"),
+    ("data.height=60", "data.height and data.width must be multiples of 8"),
+    ("data.width=0", "at least 32"),
+    ("data.height=abc", "data.height must be an integer, got 'abc'"),
+    ("data.width=67108864", "32-bit pixel indices"),
+    ("stages.0.lr=-0.001", "stage '1_depth_motion': learning rate must be > 0"),
+    ("stages.0.lr=0", "learning rate must be > 0"),
+    ("stages.2.lr=fast", "stages.2.lr must be a number, got 'fast'"),
     ("stages.1.train=pose", "train must be one of"),
+    ("stages.0.lambdas=[1,0,1]", "lambdas must be 7 finite numbers"),
+    ("stages.9.steps=1", "no stage '9'; the stages are 0 = '1_depth_motion', 1 = '2_flow'"),
+    ("stages.4_flow.steps=1", "no stage '4_flow'"),
     ("precision=fp16", "precision must be one of"),
-    ("data.nonsense=3", "unknown key"),
+    ("model.flow_width=0", "model.flow_width must be a finite number > 0"),
+    ("image_every=0", "image_every must be >= 1"),
+    ("data.stereo=yes", "data.stereo must be true or false"),
+    ("data.nonsense=3", "unknown key 'data.nonsense'"),
 ])
 def test_bad_configuration_fails_before_any_work(setting, message):
     c = cfg.preset("default")
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=re.escape(message)):
         cfg.validate(cfg.apply_override(c, setting))
+
+
+def test_stages_can_be_set_by_name():
+    c = cfg.apply_override(cfg.preset("default"), "stages.2_flow.steps=7")
+    assert c.stages[1].steps == 7 and cfg.validate(c) is c
+
+
+@pytest.mark.parametrize("text, message", [
+    ("data: [1, 2]\n", "data must be a mapping"),
+    ("stages:\n  - name: x\n    train: flow\n", "stages[0] lacks ['lambdas', 'alpha_s', 'lr', 'steps']"),
+    ("data: {height: 96\n", "not valid YAML"),
+])
+def test_bad_configuration_file_names_the_file(tmp_path, text, message):
+    path = tmp_path / "run.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=re.escape(message)) as error:
+        cfg.load(str(path))
+    assert str(path) in str(error.value)
+
+
+def test_bad_cli_settings_stop_before_any_work(tmp_path):
+    for setting, message in [("stages.9.steps=1", "no stage '9'"), ("stages.0.lr=-1", "learning rate must be > 0"),
+                             ("data.height=60", "multiples of 8")]:
+        proc = _run_cli(["--set", setting, "--out", str(tmp_path / "run")])
+        out = proc.communicate(timeout=120)[0].decode()
+        assert proc.returncode == 2 and message in out, out
+    assert not any(tmp_path.iterdir())
 
 
 def test_unknown_preset_and_cli_errors(tmp_path):
@@ -237,3 +296,49 @@ def test_non_finite_gradients_stop_fp32_and_are_skipped_in_bf16(monkeypatch, tmp
     train(c, str(tmp_path / "bf16"), progress=False)   # both updates skipped: weights stay finite
     state = torch.load(tmp_path / "bf16" / "checkpoint.pt", weights_only=False)
     assert all(torch.isfinite(v.float()).all() for v in state["networks"]["depth"].values())
+
+
+@pytest.fixture(scope="module")
+def tiny_train_set():
+    return train_module.build_datasets(tiny_config())[0]
+
+
+def _parameters_after_one_step(stage_index, train_set):
+    """Every parameter after one train_step of stage `stage_index` from the fixed seed."""
+    c = tiny_config(steps=1)
+    torch.manual_seed(c.seed)
+    nets = train_module.build_networks(c)
+    stage = c.stages[stage_index]
+    trainable = train_module.stage_networks(nets, stage)
+    optimizer = train_module.make_optimizer(nets, trainable, stage)
+    batch = train_module.collate(train_set, train_module.batch_indices(0, c.data.batch_size, len(train_set),
+                                                                       c.seed, stage_index))
+    total, _, bad = train_module.train_step(nets, nets, trainable, optimizer, batch, stage, c, 0)
+    assert torch.isfinite(total) and not bad
+    return {f"{n}.{k}": v.detach().clone() for n, net in nets.items() for k, v in net.state_dict().items()}
+
+
+# 1_depth_motion, 2_flow, and the consistency rounds 3a / 3b, which run all three networks.
+@pytest.mark.parametrize("stage_index", [0, 1, 2, 3])
+def test_one_training_step_is_bitwise_reproducible(stage_index, tiny_train_set, threads):
+    """Repeated runs of a step from the fixed seed give the same bits, with 1 thread and with 2.
+    Between 1 and 2 threads the bits differ (by up to ~1e-8 here) although every epc_ops
+    operator is thread-count independent (test_ops_common): torch's own CPU kernels are not,
+    e.g. oneDNN's convolution weight gradient and MotionNet's forward pass."""
+    runs = {}
+    for n in (1, 2, 1, 2):
+        threads(n)
+        runs.setdefault(n, []).append(_parameters_after_one_step(stage_index, tiny_train_set))
+    initial = _initial_parameters()
+    assert any(not torch.equal(runs[1][0][k], initial[k]) for k in initial), "the step changed no parameter"
+    for n, (first, again) in runs.items():
+        different = [k for k in first if not torch.equal(first[k], again[k])]
+        assert not different, (n, different[:5])
+    for k in initial:
+        torch.testing.assert_close(runs[1][0][k], runs[2][0][k], rtol=0, atol=1e-6)
+
+
+def _initial_parameters():
+    c = tiny_config()
+    torch.manual_seed(c.seed)
+    return {f"{n}.{k}": v for n, net in train_module.build_networks(c).items() for k, v in net.state_dict().items()}
