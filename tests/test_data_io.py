@@ -162,6 +162,28 @@ def test_png_errors(tmp_path):
         io.read_kitti_disparity_png(str(eight_bit))           # disparity: one channel
 
 
+@pytest.mark.parametrize("ext", [".png", ".jpg"])
+def test_truncated_and_corrupt_images_name_the_file(tmp_path, ext):
+    rng = np.random.default_rng(5)
+    ok, encoded = cv2.imencode(ext, (rng.random((48, 64, 3)) * 255).astype(np.uint8))
+    data = encoded.tobytes()
+    cases = {"truncated_half": data[:len(data) // 2], "truncated_end": data[:-3],
+             "header_only": data[:30], "garbage": b"\x00\x01 not an image at all " * 8}
+    if ext == ".png":   # every PNG chunk has a CRC: flipped bytes in the pixel data are found
+        flipped = bytearray(data)
+        for k in range(len(data) // 2, len(data) // 2 + 8):
+            flipped[k] ^= 0x5A
+        cases["flipped_bytes"] = bytes(flipped)
+    for name, content in cases.items():
+        path = tmp_path / f"{name}{ext}"
+        path.write_bytes(content)
+        with raises_naming(path, io.DataFileError) as e:
+            io.read_image(str(path))
+        assert "truncated or corrupt" in str(e.value), (name, str(e.value))
+    (tmp_path / f"whole{ext}").write_bytes(data)
+    assert io.read_image(str(tmp_path / f"whole{ext}")).shape == (48, 64, 3)
+
+
 def test_pose_calib_velodyne_errors(tmp_path):
     poses = tmp_path / "poses.txt"
     poses.write_text(" ".join(["1"] * 12) + "\n" + " ".join(["1"] * 11) + "\n")
