@@ -318,8 +318,9 @@ def _parameters_after_one_step(stage_index, train_set):
     return {f"{n}.{k}": v.detach().clone() for n, net in nets.items() for k, v in net.state_dict().items()}
 
 
-# 1_depth_motion, 2_flow, and the consistency rounds 3a / 3b, which run all three networks.
-@pytest.mark.parametrize("stage_index", [0, 1, 2, 3])
+# The consistency rounds 3a (trains depth and motion) and 3b (trains flow): each runs all three
+# networks, every operator and every loss term of its stage kind.
+@pytest.mark.parametrize("stage_index", [2, 3])
 def test_one_training_step_is_bitwise_reproducible(stage_index, tiny_train_set, threads):
     """Repeated runs of a step from the fixed seed give the same bits, with 1 thread and with 2.
     Between 1 and 2 threads the bits differ (by up to ~1e-8 here) although every epc_ops
