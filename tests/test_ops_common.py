@@ -85,8 +85,12 @@ def test_opcheck(spec):
 
 
 @parametrize_specs
-def test_bitwise_identical_for_1_and_2_threads_and_across_runs(spec, threads):
-    args = spec.make(2, 5, 24, 40, torch.float32)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_bitwise_identical_for_1_and_2_threads_and_across_runs(spec, dtype, threads):
+    # 2 x 48 rows of 64 pixels: more rows than the smallest chunk (grain) of every kernel's
+    # parallel loop, so that 2 threads really split each of them (at (2, 5, 24, 40), warp's
+    # gathers and both rigid-flow kernels ran as one chunk, and the test compared nothing).
+    args = spec.make(2, 5, 48, 64, dtype)
     results = []
     for n in (1, 2, 2):
         threads(n)
