@@ -93,7 +93,11 @@ def test_weights_from_the_paper_vector():
 @pytest.fixture(scope="module")
 def tiny_nets():
     torch.manual_seed(0)
-    return DepthNet(width=1 / 16), MotionNet(width=1 / 8), OptFlowNet(width=1 / 8)
+    flow_net = OptFlowNet(width=1 / 8)
+    with torch.no_grad():   # its flow heads start at zero; a trained net's flow is not zero or smooth
+        for head in [d.flow for d in flow_net.decoders] + [flow_net.context[-1]]:
+            head.weight.normal_(0, 0.05)
+    return DepthNet(width=1 / 16), MotionNet(width=1 / 8), flow_net
 
 
 def _run(nets, weights, alpha_s=0.01, stereo=False):
