@@ -107,93 +107,191 @@ def intrinsics(height, width):
 # ----------------------------------------------------------------------------- ray casting
 
 TEXTURE_SIZE = 512  # power of two: lookups wrap with a bit mask
+_LATTICE = 64       # value-noise lattice period (cells): the texture tiles seamlessly
 
 
-def _value_noise(u, v, seed):
-    """Smooth value noise in [0, 1] at coordinates u, v (any shape)."""
-    iu, iv = torch.floor(u), torch.floor(v)
-    fu, fv = u - iu, v - iv
-    fu, fv = fu * fu * (3 - 2 * fu), fv * fv * (3 - 2 * fv)
-    iu, iv = iu.long(), iv.long()
+def _lattice(seed):
+    """(64, 64) table of the value-noise lattice: entry [b, a] is the hashed value of cell (a, b)."""
+    a = torch.arange(_LATTICE).view(1, -1)
+    b = torch.arange(_LATTICE).view(-1, 1)
+    h = (a * 73856093) ^ (b * 19349663) ^ (seed * 83492791)
+    h = (h ^ (h >> 13)) * 1274126177
+    return ((h ^ (h >> 16)) & 0xFFFF).to(torch.float32) / 65535.0
 
-    def lattice(a, b):
-        a, b = a % 64, b % 64  # period 64 lattice cells: the texture tiles seamlessly
-        h = (a * 73856093) ^ (b * 19349663) ^ (seed * 83492791)
-        h = (h ^ (h >> 13)) * 1274126177
-        return ((h ^ (h >> 16)) & 0xFFFF).to(u.dtype) / 65535.0
 
-    top = lattice(iu, iv) * (1 - fu) + lattice(iu + 1, iv) * fu
-    bottom = lattice(iu, iv + 1) * (1 - fu) + lattice(iu + 1, iv + 1) * fu
+def _noise_octave(coords, seed):
+    """Smooth value noise in [0, 1] on the grid coords x coords (rows v, columns u): the
+    lattice is hashed once per cell and looked up, then blended with smoothstep weights."""
+    cell = torch.floor(coords)
+    f = coords - cell
+    f = f * f * (3 - 2 * f)
+    i = cell.long() % _LATTICE
+    j = (i + 1) % _LATTICE
+    table = _lattice(seed)
+    fu, fv = f.view(1, -1), f.view(-1, 1)
+    rows, rows_next = table.index_select(0, i), table.index_select(0, j)
+    top = rows.index_select(1, i) * (1 - fu) + rows.index_select(1, j) * fu
+    bottom = rows_next.index_select(1, i) * (1 - fu) + rows_next.index_select(1, j) * fu
     return top * (1 - fv) + bottom * fv
 
 
 _TEXTURES = {}
+_MAX_TEXTURES = 16
 
 
 def _texture(seed):
-    """A tiling 512 x 512 fractal noise texture (three octaves), made once per seed: the
-    renderer looks it up instead of evaluating noise at every sample."""
+    """A tiling 512 x 512 fractal noise texture (three octaves), flattened, made once per seed:
+    the renderer looks it up instead of evaluating noise at every sample."""
     if seed not in _TEXTURES:
-        g = torch.arange(TEXTURE_SIZE, dtype=torch.float32) * (64 / TEXTURE_SIZE)
-        v, u = torch.meshgrid(g, g, indexing="ij")
-        tex = sum(_value_noise(u * s, v * s, seed + k) / (k + 1) for k, s in enumerate((1, 4, 16))) / 1.8333
+        g = torch.arange(TEXTURE_SIZE, dtype=torch.float32) * (_LATTICE / TEXTURE_SIZE)
+        tex = sum(_noise_octave(g * s, seed + k) / (k + 1) for k, s in enumerate((1, 4, 16))) / 1.8333
+        if len(_TEXTURES) >= _MAX_TEXTURES:
+            _TEXTURES.pop(next(iter(_TEXTURES)))
         _TEXTURES[seed] = tex.flatten().contiguous()
     return _TEXTURES[seed]
 
 
-def _lookup(texture, u, v):
-    """Nearest texel at surface coordinates (u, v); 8 texels per unit, wrapping."""
-    mask = TEXTURE_SIZE - 1
-    iu = (u * 8).floor().long() & mask
-    iv = (v * 8).floor().long() & mask
-    return texture[iv * TEXTURE_SIZE + iu]
+@dataclass
+class Hits:
+    """Pixel-centre ground truth of a view, (H, W) numpy arrays."""
+
+    depth: np.ndarray     # float32 camera z
+    ids: np.ndarray       # int32 GROUND_ID, SKY_ID or 1 + box index
+    points: tuple         # float32 world hit points x, y, z
 
 
 @dataclass
-class Hits:
-    depth: torch.Tensor   # (H, W) camera z
-    ids: torch.Tensor     # (H, W) long: GROUND_ID, SKY_ID or 1 + box index
-    axis: torch.Tensor    # (H, W) long: the box face's normal axis (0, 1, 2), 1 for the ground
-    points: torch.Tensor  # (H, W, 3) world hit points
+class View:
+    """One cast of a view (numpy): the nearest hit of every sample and the tables it indexes.
+
+    ``entry`` is 0 for the ground or the sky (``id_row`` says which) and otherwise 1 + the
+    index of the winning (box, column) entry of the column tables, plus TOP_FACE if the hit
+    is on the box's top (or bottom) face. A hit on an x- or z-facing side lies at depth
+    ``near_xz`` of its entry, so everything about it but its height is a property of the
+    entry."""
+
+    shape: tuple          # (H, W) samples
+    centre: np.ndarray    # (3,) camera centre
+    dx: np.ndarray        # (W,) ray direction x per column (world; the camera is upright)
+    dy: np.ndarray        # (H,) ray direction y per row
+    dz: np.ndarray        # (W,) ray direction z per column (1 in the camera: t is the depth)
+    depth: np.ndarray     # (H, W) float32 camera z of the nearest hit (SKY_DEPTH on the sky)
+    entry: np.ndarray     # (H, W) int32, see above
+    id_row: np.ndarray    # (H,) int32 GROUND_ID or SKY_ID: what a row sees where no box is
+    ground_from: int      # the first row that can see the ground
+    box: np.ndarray       # per column-table entry (entry 0 a dummy): the box index,
+    col: np.ndarray       # its column,
+    near_xz: np.ndarray   # the entry distance of its x and z slabs (the depth of a side hit),
+    axis_xz: np.ndarray   # which of the two that is (0 or 2, x on ties)
 
 
-def cast(pose, K, height, width, lo, hi, rects, scale=1):
-    """Casts one ray per pixel of a camera with pose (4, 4) and intrinsics K.
+TOP_FACE = 1 << 30
+_F = np.float32
 
-    scale > 1 casts a scale x scale denser grid of the same view (supersampling);
-    rects are the boxes' pixel rectangles at scale 1 (from :func:`screen_rectangles`).
+
+def _upright(pose):
+    """Whether the camera only yaws (its y axis is the world's): then a ray's x and z direction
+    depend on its column only and its y direction on its row only."""
+    R = pose[:3, :3]
+    return bool(R[1, 0] == 0 and R[1, 1] == 1 and R[1, 2] == 0 and R[0, 1] == 0 and R[2, 1] == 0)
+
+
+def _reciprocal(d):
+    return _F(1) / np.where(np.abs(d) < _F(1e-9), _F(1e-9), d)
+
+
+def _remainder(a, b):
+    """torch.remainder (numpy's is several times slower), on numpy arrays."""
+    return torch.remainder(torch.from_numpy(a), b if np.isscalar(b) else torch.from_numpy(b)).numpy()
+
+
+def cast(pose, K, height, width, lo, hi, boxes, scale=1):
+    """Casts one ray per sample of an upright camera (pose (4, 4), intrinsics K, numpy float32):
+    a :class:`View` of the scale x scale denser grid for scale > 1 (supersampling).
+
+    boxes are the visible boxes and their pixel rectangles at scale 1 (numpy, from
+    :func:`screen_rectangles`). The ground is analytic; each box is slab-tested on the samples
+    of its rectangle, in index order with a strict depth test (so ties go to the lower index).
+    The slab test splits into terms per (box, column) (the x and z slabs) and per (box, row)
+    (the y slab), tabulated for all boxes at once, so a box costs a handful of numpy calls on
+    its rectangle: a broadcast max and min, three compares, two masked copies.
     """
+    if not _upright(pose):
+        raise ValueError("cast: the camera must be upright (yaw only), as make_world's are")
     R, c = pose[:3, :3], pose[:3, 3]
     Hs, Ws = height * scale, width * scale
     # Sample q of the dense grid sits at (q + 0.5) / scale - 0.5 in pixels of the view.
-    xs = (torch.arange(Ws, dtype=torch.float32) + 0.5) / scale - 0.5
-    ys = (torch.arange(Hs, dtype=torch.float32) + 0.5) / scale - 0.5
-    dirs_cam = torch.stack([((xs - K[0, 2]) / K[0, 0]).expand(Hs, Ws),
-                            ((ys - K[1, 2]) / K[1, 1]).view(-1, 1).expand(Hs, Ws),
-                            torch.ones(Hs, Ws)], -1)          # z = 1: t is the camera depth
-    dirs = dirs_cam @ R.T
-    depth = torch.full((Hs, Ws), SKY_DEPTH)
-    ids = torch.full((Hs, Ws), SKY_ID, dtype=torch.long)
-    axis = torch.ones((Hs, Ws), dtype=torch.long)
-    t_ground = (CAMERA_HEIGHT - c[1]) / dirs[..., 1].clamp(min=1e-6)
-    ground = (dirs[..., 1] > 1e-6) & (t_ground < SKY_DEPTH)
-    depth = torch.where(ground, t_ground, depth)
-    ids[ground] = GROUND_ID
-    # Boxes: each tested only on the rectangle of pixels its (near-clipped) projection covers.
-    for b, (r0, r1, c0, c1) in rects:
-        r0, r1, c0, c1 = r0 * scale, r1 * scale, c0 * scale, c1 * scale
-        d = dirs[r0:r1, c0:c1]
-        inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
-        t1, t2 = (lo[b] - c) * inv, (hi[b] - c) * inv
-        near, near_axis = torch.minimum(t1, t2).max(-1)
-        far = torch.maximum(t1, t2).min(-1).values
-        current = depth[r0:r1, c0:c1]
-        hit = (near < far) & (near > 0.05) & (near < current)
-        current.copy_(torch.where(hit, near, current))
-        ids[r0:r1, c0:c1].masked_fill_(hit, b + 1)
-        axis[r0:r1, c0:c1] = torch.where(hit, near_axis, axis[r0:r1, c0:c1])
-    points = c + dirs * depth.unsqueeze(-1)
-    return Hits(depth, ids, axis, points)
+    xs = (np.arange(Ws, dtype=_F) + _F(0.5)) / _F(scale) - _F(0.5)
+    ys = (np.arange(Hs, dtype=_F) + _F(0.5)) / _F(scale) - _F(0.5)
+    xn, yn = (xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1]
+    dx, dy, dz = xn * R[0, 0] + R[0, 2], yn, xn * R[2, 0] + R[2, 2]
+    # Ground (rows below the horizon) or sky, per row.
+    t_ground = (_F(CAMERA_HEIGHT) - c[1]) / np.maximum(dy, _F(1e-6))
+    ground = (dy > _F(1e-6)) & (t_ground < _F(SKY_DEPTH))
+    depth = np.repeat(np.where(ground, t_ground, _F(SKY_DEPTH))[:, None], Ws, 1)
+    entry = np.zeros((Hs, Ws), np.int32)
+    index, rects = boxes
+    V = len(index)
+    r0, r1, c0, c1 = (rects * scale).T
+    lo_c, hi_c = lo[index] - c, hi[index] - c
+    # Column table: per (box, column of its rectangle) the x and z slabs.
+    w = c1 - c0
+    col_start = np.cumsum(w) - w
+    col_box = np.repeat(np.arange(V), w)
+    col = np.arange(len(col_box)) - (col_start - c0)[col_box]
+    inv_x, inv_z = _reciprocal(dx)[col], _reciprocal(dz)[col]
+    t1x, t2x = lo_c[col_box, 0] * inv_x, hi_c[col_box, 0] * inv_x
+    t1z, t2z = lo_c[col_box, 2] * inv_z, hi_c[col_box, 2] * inv_z
+    near_x, near_z = np.minimum(t1x, t2x), np.minimum(t1z, t2z)
+    near_xz = np.maximum(near_x, near_z)
+    far_xz = np.minimum(np.maximum(t1x, t2x), np.maximum(t1z, t2z))
+    axis_xz = np.where(near_x >= near_z, 0, 2).astype(np.int32)     # the first axis on ties, as argmax
+    # The y slab wins (a top or bottom face) if its entry distance is the largest, z losing ties.
+    y_beats = np.where(axis_xz == 0, near_xz, np.nextafter(near_xz, _F(-np.inf)))
+    code = np.arange(1, len(col_box) + 1, dtype=np.int32)
+    # Row table: per (box, row of its rectangle) the y slab.
+    h = r1 - r0
+    row_start = np.cumsum(h) - h
+    row_box = np.repeat(np.arange(V), h)
+    row = np.arange(len(row_box)) - (row_start - r0)[row_box]
+    inv_y = _reciprocal(dy)[row]
+    t1y, t2y = lo_c[row_box, 1] * inv_y, hi_c[row_box, 1] * inv_y
+    near_y, far_y = np.minimum(t1y, t2y)[:, None], np.maximum(t1y, t2y)[:, None]
+    # Only a box whose top (bottom) is below (above) the camera can show that face; only a box
+    # that reaches within 0.05 of the camera plane needs the near > 0.05 test.
+    flat = (lo_c[:, 1] > 0) | (hi_c[:, 1] < 0)
+    close = np.minimum.reduceat(near_xz, col_start) <= _F(0.05) if V else flat
+    far = np.empty(Hs * Ws, _F)
+    for a0, a1, b0, b1, rr0, rr1, cc0, cc1, f, n in zip(
+            row_start.tolist(), (row_start + h).tolist(), col_start.tolist(), (col_start + w).tolist(),
+            r0.tolist(), r1.tolist(), c0.tolist(), c1.tolist(), flat.tolist(), close.tolist()):
+        ny = near_y[a0:a1]
+        near = np.maximum(near_xz[b0:b1], ny)
+        current = depth[rr0:rr1, cc0:cc1]
+        limit = far[:near.size].reshape(near.shape)
+        np.minimum(far_xz[b0:b1], far_y[a0:a1], out=limit)
+        np.minimum(limit, current, out=limit)      # near < far and near < the depth so far
+        hit = near < limit
+        if n:
+            hit &= near > _F(0.05)
+        np.copyto(current, near, where=hit)
+        codes = code[b0:b1]
+        if f:
+            codes = np.where(ny > y_beats[b0:b1], codes | TOP_FACE, codes)
+        np.copyto(entry[rr0:rr1, cc0:cc1], codes, where=hit)
+    z1 = np.zeros(1, np.int64)
+    return View((Hs, Ws), c, dx, dy, dz, depth, entry, np.where(ground, GROUND_ID, SKY_ID).astype(np.int32),
+                Hs - int(ground.sum()), np.concatenate([z1, index[col_box]]), np.concatenate([z1, col]),
+                np.concatenate([np.full(1, np.inf, _F), near_xz]), np.concatenate([z1.astype(np.int32), axis_xz]))
+
+
+def _hits(view):
+    """The ground truth of a (scale 1) view: depth, ids and world points per pixel."""
+    depth, c = view.depth, view.centre
+    box_id = np.concatenate([np.zeros(1, np.int32), (view.box[1:] + 1).astype(np.int32)])
+    ids = np.where(view.entry > 0, box_id.take(view.entry & (TOP_FACE - 1)), view.id_row[:, None])
+    points = (c[0] + view.dx * depth, c[1] + view.dy[:, None] * depth, c[2] + view.dz * depth)
+    return Hits(depth, ids, points)
 
 
 _EDGES = torch.tensor([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
@@ -201,8 +299,9 @@ _CORNER_BITS = torch.tensor([[(k >> 2) & 1, (k >> 1) & 1, k & 1] for k in range(
 
 
 def screen_rectangles(lo, hi, pose, K, height, width, near=0.1, max_depth=SKY_DEPTH):
-    """[(box index, (r0, r1, c0, c1))] of the boxes in view: the pixel rectangle covered by
-    each box's projection after clipping it at the near plane. All boxes at once."""
+    """(box indices (V,), rectangles (V, 4) as r0, r1, c0, c1) of the boxes in view: the pixel
+    rectangle covered by each box's projection after clipping it at the near plane. All boxes
+    at once."""
     corners = torch.where(_CORNER_BITS, hi.unsqueeze(1), lo.unsqueeze(1))            # (B, 8, 3)
     world_to_cam = torch.linalg.inv(pose)
     cam = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
@@ -226,87 +325,198 @@ def screen_rectangles(lo, hi, pose, K, height, width, near=0.1, max_depth=SKY_DE
     r1 = (vmax.ceil() + 2).clamp(0, height)
     nearest = torch.where(usable[:, :8], cam[..., 2], big).min(1).values
     visible = usable.any(1) & (c0 < c1) & (r0 < r1) & (nearest < max_depth)
-    rows = torch.stack([r0, r1, c0, c1], 1).long()[visible].tolist()
-    return list(zip(torch.nonzero(visible).flatten().tolist(), rows))
+    index = torch.nonzero(visible).flatten()
+    return index, torch.stack([r0, r1, c0, c1], 1).long().index_select(0, index)
 
 
 SUN = torch.tensor([0.35, -0.85, 0.4]) / math.sqrt(0.35 ** 2 + 0.85 ** 2 + 0.4 ** 2)
+_LAMBERT = (0.45 + 0.55 * SUN.abs()).numpy()   # diffuse light of x, y, z facing faces (0.45 + 0.55 |n . sun|)
+_GROUND_LIGHT = 0.55 + 0.45 * float(-SUN[1])
+_MASK = TEXTURE_SIZE - 1
+_BAND = 1 << 15      # samples shaded at a time: the working set stays in the core's cache
 
 
-def shade(hits, lo, colours, building, velocities, frame, seed):
-    """RGB (H, W, 3) of the hit points: textures fixed to each surface (object-local for
-    boxes). Computed for every sample with selects (no boolean indexing: it is slower)."""
-    H, W = hits.depth.shape
-    tex = _texture(seed)
-    p = hits.points
-    x, z = p[..., 0], p[..., 2]
-    # Ground: asphalt inside the road, tiled pavement outside, lane markings.
-    road = x.abs() < ROAD_HALF_WIDTH
-    tone = torch.where(road, 0.28 + 0.25 * _lookup(tex, x * 1.5, z * 1.5), 0.5 + 0.3 * _lookup(tex, x * 0.7 + 37, z * 0.7))
-    tiles = (~road) & ((torch.remainder(z, 1.2) < 0.06) | (torch.remainder(x, 1.2) < 0.06))
-    marking = ((x.abs() < 0.08) & (torch.remainder(z, 6.0) < 3.0)) | ((x.abs() - (ROAD_HALF_WIDTH - 0.15)).abs() < 0.08)
-    tone = torch.where(marking, 0.92, torch.where(tiles, tone * 0.6, tone)) * (0.55 + 0.45 * float(-SUN[1]))
-    ground_rgb = tone.unsqueeze(-1).expand(H, W, 3)
-    # Boxes: surface coordinates of the hit face, in the object's own frame.
-    b = (hits.ids - 1).clamp(min=0)
-    local = p - (lo[b] + velocities[b] * frame)
-    a = hits.axis
-    u = torch.where(a == 0, local[..., 2], local[..., 0])
-    v = torch.where(a == 1, local[..., 2], local[..., 1])
-    box_rgb = (0.55 + 0.45 * _lookup(tex, u * 2.0 + 101, v * 2.0)).unsqueeze(-1) * colours[b]
-    is_building = building[b]
-    windows = is_building & (torch.remainder(u, 2.5) > 1.4) & (torch.remainder(v, 3.0) > 1.6)
-    stripes = (~is_building) & (torch.remainder(v, 0.5) < 0.08)
-    dim = torch.where(windows, 0.35, torch.where(stripes, 0.5, 1.0)).unsqueeze(-1)
-    lambert = SUN.abs()[a]  # |n . sun| for the axis-aligned face normal
-    box_rgb = box_rgb * dim * (0.45 + 0.55 * lambert).unsqueeze(-1)
-    rows = torch.linspace(0, 1, H).view(H, 1, 1)
-    sky_rgb = torch.cat([0.55 + 0.2 * rows, 0.7 + 0.15 * rows, 0.95 - 0.05 * rows], -1).expand(H, W, 3)
-    ids = hits.ids.unsqueeze(-1)
-    return torch.where(ids > 0, box_rgb, torch.where(ids == GROUND_ID, ground_rgb, sky_rgb)).clamp(0, 1)
+def _texel_index(u, v):
+    """Flat texel index (int64) of surface coordinates u, v (8 texels per unit, wrapping)."""
+    iv = np.floor(v * _F(8)).astype(np.int64)
+    iv &= _MASK
+    iv <<= 9
+    iu = np.floor(u * _F(8)).astype(np.int64)
+    iu &= _MASK
+    iv += iu
+    return iv
+
+
+def _image(view, lo, colours, building, seed, s):
+    """The anti-aliased RGB image (3, H, W) of a view cast at scale s: its samples shaded —
+    textures fixed to each surface (object-local for boxes, whose min corners at this frame
+    are lo), Lambert shading, a sky gradient — and averaged over each pixel's s x s samples.
+
+    Box hits are shaded from the column tables: a side hit's surface coordinate u (its texel
+    column, window column) and its light are properties of its (box, column) entry, so per
+    sample only the height coordinate v is computed; the few top-face hits are shaded on their
+    own, the ground only where it is seen. Rows are shaded in bands of about _BAND samples."""
+    Hs, Ws = view.shape
+    tex = _texture(seed).numpy()
+    c, dx, dy, dz = view.centre, view.dx, view.dy, view.dz
+    # Per column-table entry (entry 0 a dummy): the side hit at depth near_xz.
+    box, col, axis = view.box, view.col, view.axis_xz
+    lo_e = lo[box]
+    d_e = np.where(np.isfinite(view.near_xz), view.near_xz, _F(0))
+    x_e, z_e = c[0] + dx[col] * d_e, c[2] + dz[col] * d_e
+    u_e = np.where(axis == 0, z_e - lo_e[:, 2], x_e - lo_e[:, 0])
+    iu_e = np.floor((u_e * _F(2.0) + _F(101)) * _F(8)).astype(np.int64) & _MASK
+    is_building = building[box]
+    window_from = np.where(is_building & (_remainder(u_e, 2.5) > _F(1.4)), _F(1.6), _F(np.inf))
+    stripe_below = np.where(is_building, _F(-np.inf), _F(0.08))
+    period = np.where(is_building, _F(3.0), _F(0.5))
+    columns = np.tile(np.arange(Ws), max(1, _BAND // (Ws * s)) * s)     # column of each sample of a band
+    light_e = _LAMBERT[axis]
+    rgb_e = colours[box].T.copy()
+    lo_y = lo_e[:, 1].copy()
+    sky_rows = torch.linspace(0, 1, Hs).numpy()      # torch's float32 linspace
+    sky = np.stack([_F(0.55) + _F(0.2) * sky_rows, _F(0.7) + _F(0.15) * sky_rows, _F(0.95) - _F(0.05) * sky_rows])
+    H, W = Hs // s, Ws // s
+    image = np.empty((3, H, W), _F)
+    band = max(1, _BAND // (Ws * s)) * s
+    for r0 in range(0, Hs, band):
+        r1 = min(Hs, r0 + band)
+        n = (r1 - r0) * Ws
+        depth, entry = view.depth[r0:r1], view.entry[r0:r1]
+        e = (entry & (TOP_FACE - 1)).reshape(-1).astype(np.intp)    # (np.take is slow with int32)
+        y = c[1] + dy[r0:r1, None] * depth
+        v = (y - lo_y.take(e).reshape(r1 - r0, Ws)).reshape(-1)
+        t = np.floor((v * _F(2.0)) * _F(8)).astype(np.int64)
+        t &= _MASK
+        t <<= 9
+        t += iu_e.take(e)
+        texel = tex.take(t)
+        texel *= _F(0.45)
+        texel += _F(0.55)
+        stripe = _remainder(v, period.take(e))
+        dim = np.where(stripe > window_from.take(e), _F(0.35), np.where(stripe < stripe_below.take(e), _F(0.5), _F(1.0)))
+        light = light_e.take(e)
+        top = np.flatnonzero(entry.reshape(-1) >= TOP_FACE)
+        if len(top):     # top faces: both surface coordinates vary
+            et, dt = e[top], depth.reshape(-1)[top]
+            ct = columns.take(top)
+            lt = lo_e[et]
+            u = (c[0] + dx[ct] * dt) - lt[:, 0]
+            vt = (c[2] + dz[ct] * dt) - lt[:, 2]
+            bt = is_building[et]
+            windows = bt & (_remainder(u, 2.5) > _F(1.4)) & (_remainder(vt, 3.0) > _F(1.6))
+            stripes = ~bt & (_remainder(vt, 0.5) < _F(0.08))
+            texel[top] = _F(0.55) + _F(0.45) * tex.take(_texel_index(u * _F(2.0) + _F(101), vt * _F(2.0)))
+            dim[top] = np.where(windows, _F(0.35), np.where(stripes, _F(0.5), _F(1.0)))
+            light[top] = _LAMBERT[1]
+        out = np.empty((3, r1 - r0, Ws), _F)
+        off_box = entry <= 0
+        for k in range(3):
+            lit = out[k].reshape(-1)
+            np.take(rgb_e[k], e, out=lit)    # ((colour * texel) * dim) * light
+            lit *= texel
+            lit *= dim
+            lit *= light
+            np.copyto(out[k], sky[k, r0:r1, None], where=off_box)
+        g0 = max(view.ground_from, r0)
+        if g0 < r1:      # the ground, where seen
+            seen = np.flatnonzero((entry[g0 - r0:] == 0) & (view.id_row[g0:r1, None] == GROUND_ID))
+            cols = columns.take(seen)
+            t_g = depth[g0 - r0:].reshape(-1)[seen]
+            x, z = c[0] + dx[cols] * t_g, c[2] + dz[cols] * t_g
+            ax = np.abs(x)
+            road = ax < _F(ROAD_HALF_WIDTH)
+            tone = tex.take(_texel_index(np.where(road, x * _F(1.5), x * _F(0.7) + _F(37)),
+                                         np.where(road, z * _F(1.5), z * _F(0.7))))
+            tone = np.where(road, _F(0.28) + _F(0.25) * tone, _F(0.5) + _F(0.3) * tone)
+            pavement = np.flatnonzero(~road)     # tiles: joints every 1.2 m off the road
+            xp, zp = x[pavement], z[pavement]
+            tiles = (_remainder(zp, 1.2) < _F(0.06)) | (_remainder(xp, 1.2) < _F(0.06))
+            tone[pavement[tiles]] *= _F(0.6)
+            centre = np.flatnonzero(ax < _F(0.08))     # the dashed centre line and the edge lines
+            tone[centre[_remainder(z[centre], 6.0) < _F(3.0)]] = _F(0.92)
+            tone[np.abs(ax - _F(ROAD_HALF_WIDTH - 0.15)) < _F(0.08)] = _F(0.92)
+            tone *= _F(_GROUND_LIGHT)
+            seen += (g0 - r0) * Ws
+            for k in range(3):
+                out[k].reshape(-1)[seen] = tone
+        # Pixel means: the window's samples summed in row-major order, over s * s (as avg_pool2d).
+        # (Every sample lies in [0, 1] by construction, so clipping after pooling changes nothing.)
+        total = out[:, 0::s, 0::s].copy()
+        for i in range(s):
+            for j in range(s):
+                if i or j:
+                    total += out[:, i::s, j::s]
+        if s > 1:
+            total /= _F(s * s)
+        np.clip(total, 0, 1, out=total)
+        image[:, r0 // s:r1 // s] = total
+    return image
 
 
 # ----------------------------------------------------------------------------- sequences
 
-def _render_view(pose, K, height, width, lo, hi, scene, frame, seed, samples):
-    """(centre hits, anti-aliased image (3, H, W)): the image is the mean of samples x samples
-    sub-pixel casts, and for odd `samples` the centre sub-sample doubles as the exact
-    pixel-centre ground truth, so no extra cast is needed."""
-    rects = screen_rectangles(lo, hi, pose, K, height, width)
-    dense = cast(pose, K, height, width, lo, hi, rects, samples)
-    rgb = shade(dense, lo, *scene, frame, seed).permute(2, 0, 1)
-    image = F.avg_pool2d(rgb.unsqueeze(0), samples).squeeze(0) if samples > 1 else rgb
+CACHE_VERSION = 2   # part of the cache key: bump whenever the rendered output changes
+
+
+def _render_view(pose, K, height, width, lo, hi, colours, building, seed, samples, centre=True):
+    """(centre hits or None, anti-aliased image (3, H, W)) of a view (numpy in and out, except
+    pose, K, lo, hi also as torch tensors for the screen rectangles): the image is the mean of
+    samples x samples sub-pixel casts; for odd `samples` the centre sub-sample doubles as the
+    exact pixel-centre ground truth, otherwise the pixel centres get a cast of their own."""
+    (pose_t, pose), (K_t, K_n), (lo_t, lo_n), (hi_t, hi_n) = pose, K, lo, hi
+    index, rects = screen_rectangles(lo_t, hi_t, pose_t, K_t, height, width)
+    boxes = (index.numpy(), rects.numpy())
+    dense = cast(pose, K_n, height, width, lo_n, hi_n, boxes, samples)
+    image = _image(dense, lo_n, colours, building, seed, samples)
+    if not centre:
+        return None, image
     if samples % 2 == 1:
-        k = samples // 2
-        centre = Hits(dense.depth[k::samples, k::samples], dense.ids[k::samples, k::samples],
-                      dense.axis[k::samples, k::samples], dense.points[k::samples, k::samples])
-    else:
-        centre = cast(pose, K, height, width, lo, hi, rects)
-    return centre, image.contiguous()
+        hits, k = _hits(dense), samples // 2
+        return Hits(hits.depth[k::samples, k::samples], hits.ids[k::samples, k::samples],
+                    tuple(p[k::samples, k::samples] for p in hits.points)), image
+    return _hits(cast(pose, K_n, height, width, lo_n, hi_n, boxes)), image
 
 
-def _flow_between(hits_a, pose_b, K, velocities, step, hits_b):
-    """Flow from view a to view b (the object motion between them is velocity * step),
-    and occlusion (1 where a pixel of a is hidden in b or leaves the image)."""
+def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, occlusion=True):
+    """Flow (2, H, W) from view a to view b (the object motion between them is velocity *
+    step), and, if asked, occlusion (1, H, W): 1 where a pixel of a is hidden in b or leaves
+    the image. numpy; pose_b and K torch."""
     H, W = hits_a.depth.shape
-    moved = hits_a.points.clone()
-    obj = hits_a.ids > 0
-    moved[obj] = moved[obj] + velocities[hits_a.ids[obj] - 1] * step
+    ids_a = hits_a.ids.astype(np.intp)
+    moved = []
+    for k in range(3):     # world points moved with their objects
+        p = hits_a.points[k]
+        if velocities[:, k].any():
+            p = p + np.concatenate([np.zeros(2, _F), velocities[:, k] * _F(step)]).take(ids_a + 1)
+        moved.append(torch.from_numpy(np.ascontiguousarray(p)))
+    mx, my, mz = moved
     world_to_cam = torch.linalg.inv(pose_b)
-    cam = moved @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-    z = cam[..., 2].clamp(min=1e-3)
-    u = K[0, 0] * cam[..., 0] / z + K[0, 2]
-    v = K[1, 1] * cam[..., 1] / z + K[1, 2]
-    xs = torch.arange(W, dtype=torch.float32).view(1, W)
-    ys = torch.arange(H, dtype=torch.float32).view(H, 1)
-    flow = torch.stack([u - xs, v - ys])
-    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (cam[..., 2] > 1e-3)
-    ui, vi = u.round().clamp(0, W - 1).long(), v.round().clamp(0, H - 1).long()
-    seen_depth = hits_b.depth[vi, ui]
-    seen_id = hits_b.ids[vi, ui]
-    visible = inside & ((seen_id == hits_a.ids) | ((seen_depth - cam[..., 2]).abs() < 0.03 * cam[..., 2] + 0.05))
-    visible = visible & (cam[..., 2] <= seen_depth * 1.03 + 0.1)
-    return flow, (~visible).float().unsqueeze(0)
+    R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
+    # Multiply-adds in the order (and with the fused rounding) of the matmul moved @ R.T; a zero
+    # (or, on the diagonal, unit) factor of an upright camera drops out exactly.
+    cam = []
+    for k in range(3):
+        terms = [(m, R[k, j]) for j, m in enumerate((mx, my, mz)) if j == k or R[k, j] != 0]
+        (m0, r0), rest = terms[0], terms[1:]
+        acc = m0 * r0 if r0 != 1 or rest else m0
+        for m, r in rest:
+            acc = torch.addcmul(acc, m, r)
+        cam.append((acc + t[k]).numpy())
+    cx, cy, cz = cam
+    Kn = K.numpy()
+    z = np.maximum(cz, _F(1e-3))
+    u = Kn[0, 0] * cx / z + Kn[0, 2]
+    v = Kn[1, 1] * cy / z + Kn[1, 2]
+    flow = np.stack([u - np.arange(W, dtype=_F), v - np.arange(H, dtype=_F)[:, None]])
+    if not occlusion:
+        return flow, None
+    inside = (u >= 0) & (u <= _F(W - 1)) & (v >= 0) & (v <= _F(H - 1)) & (cz > _F(1e-3))
+    seen = np.clip(np.round(v), 0, H - 1).astype(np.intp) * W + np.clip(np.round(u), 0, W - 1).astype(np.intp)
+    seen_depth, seen_id = hits_b.depth.take(seen), hits_b.ids.take(seen)
+    visible = inside & ((seen_id == hits_a.ids) | (np.abs(seen_depth - cz) < _F(0.03) * cz + _F(0.05)))
+    visible &= cz <= seen_depth * _F(1.03) + _F(0.1)
+    return flow, (~visible).astype(_F)[None]
 
 
 def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
@@ -315,7 +525,7 @@ def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
     Args:
         seed: scene and trajectory seed (deterministic). num_frames >= 2.
         height, width: image size. cache_dir: if given, results are cached there as .npz,
-            keyed by every generation parameter.
+            keyed by every generation parameter and CACHE_VERSION.
         options: fields of :class:`WorldOptions`.
 
     Returns:
@@ -333,7 +543,8 @@ def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
         raise ValueError(f"render_sequence: image size must be at least 8 x 8, got {height} x {width}")
     key = None
     if cache_dir is not None:
-        key = hashlib.sha1(repr((seed, num_frames, height, width, sorted(asdict(opts).items()), 1)).encode()).hexdigest()[:16]
+        key = hashlib.sha1(repr((seed, num_frames, height, width, sorted(asdict(opts).items()),
+                                 CACHE_VERSION)).encode()).hexdigest()[:16]
         path = os.path.join(cache_dir, f"synthetic_{key}.npz")
         if os.path.exists(path):
             with np.load(path) as data:
@@ -344,41 +555,44 @@ def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
     lo = torch.tensor(np.stack([b.lo for b in boxes]), dtype=torch.float32)
     hi = torch.tensor(np.stack([b.hi for b in boxes]), dtype=torch.float32)
     velocities = torch.tensor(np.stack([b.velocity for b in boxes]), dtype=torch.float32)
-    colours = torch.tensor(np.stack([b.colour for b in boxes]), dtype=torch.float32)
-    building = torch.tensor([b.kind == "building" for b in boxes])
-    moving_box = velocities.abs().sum(-1) > 0
-    scene = (colours, building, velocities)
+    colours = torch.tensor(np.stack([b.colour for b in boxes]), dtype=torch.float32).numpy()
+    building = np.array([b.kind == "building" for b in boxes])
+    moving_box = np.concatenate([[False, False], (velocities.abs().sum(-1) > 0).numpy()])   # by id + 1
     right_offset = torch.eye(4)
     right_offset[0, 3] = STEREO_BASELINE
-    images, images_right, hits = [], [], []
+    K_both = (K, K.numpy())
+    images = np.empty((num_frames, 3, height, width), _F)
+    images_right = np.empty((num_frames, 3, height, width), _F) if opts.stereo else None
+    hits = []
     for i in range(num_frames):
         lo_i, hi_i = lo + velocities * i, hi + velocities * i
-        centre, image = _render_view(poses[i], K, height, width, lo_i, hi_i, scene, i, seed, opts.supersampling)
+        scene = ((lo_i, lo_i.numpy()), (hi_i, hi_i.numpy()), colours, building, seed, opts.supersampling)
+        centre, images[i] = _render_view((poses[i], poses[i].numpy()), K_both, height, width, *scene)
         hits.append(centre)
-        images.append(image)
         if opts.stereo:
-            images_right.append(_render_view(poses[i] @ right_offset, K, height, width, lo_i, hi_i, scene, i, seed,
-                                             opts.supersampling)[1])
+            right = poses[i] @ right_offset
+            images_right[i] = _render_view((right, right.numpy()), K_both, height, width, *scene, centre=False)[1]
+    v = velocities.numpy()
     forward, backward, occlusion = [], [], []
     for i in range(num_frames - 1):
-        f, occ = _flow_between(hits[i], poses[i + 1], K, velocities, 1.0, hits[i + 1])
-        b, _ = _flow_between(hits[i + 1], poses[i], K, velocities, -1.0, hits[i])
+        f, occ = _flow_between(hits[i], poses[i + 1], K, v, 1.0, hits[i + 1])
         forward.append(f)
-        backward.append(b)
         occlusion.append(occ)
+        backward.append(_flow_between(hits[i + 1], poses[i], K, v, -1.0, hits[i], occlusion=False)[0])
+    ids = np.stack([h.ids for h in hits])
     out = {
-        "images": torch.stack(images),
-        "depth": torch.stack([h.depth for h in hits]).unsqueeze(1),
+        "images": torch.from_numpy(images),
+        "depth": torch.from_numpy(np.stack([h.depth for h in hits])[:, None]),
         "K": K,
         "poses": poses,
         "baseline": torch.tensor(STEREO_BASELINE),
-        "flow_forward": torch.stack(forward),
-        "flow_backward": torch.stack(backward),
-        "occlusion": torch.stack(occlusion),
-        "moving_mask": torch.stack([((h.ids > 0) & moving_box[(h.ids - 1).clamp(min=0)]).float() for h in hits]).unsqueeze(1),
+        "flow_forward": torch.from_numpy(np.stack(forward)),
+        "flow_backward": torch.from_numpy(np.stack(backward)),
+        "occlusion": torch.from_numpy(np.stack(occlusion)),
+        "moving_mask": torch.from_numpy(moving_box.take(ids + 1).astype(_F)[:, None]),
     }
     if opts.stereo:
-        out["images_right"] = torch.stack(images_right)
+        out["images_right"] = torch.from_numpy(images_right)
     if key is not None:
         os.makedirs(cache_dir, exist_ok=True)
         tmp = os.path.join(cache_dir, f".synthetic_{key}.{os.getpid()}.npz")
