@@ -2,6 +2,7 @@ import pytest
 import torch
 
 import epc_ops
+from epc.data import synthetic
 from epc.data.synthetic import SyntheticSnippets, render_sequence
 from epc.geometry import invert_transform
 
@@ -30,6 +31,20 @@ def test_deterministic_for_a_seed():
     for key in a:
         assert torch.equal(a[key], b[key])
     assert not torch.equal(a["images"], c["images"])
+
+
+def test_deterministic_whatever_the_thread_count(monkeypatch):
+    # Frames render on RENDER_THREADS threads; the result must not depend on it (nor on the
+    # order the threads finish), and torch's thread setting must be restored afterwards.
+    threads = torch.get_num_threads()
+    runs = []
+    for n in (1, 2, 2):
+        monkeypatch.setattr(synthetic, "RENDER_THREADS", n)
+        runs.append(render_sequence(11, 4, 40, 96, supersampling=2, stereo=True))
+        assert torch.get_num_threads() == threads
+    for run in runs[1:]:
+        for key in runs[0]:
+            assert torch.equal(runs[0][key], run[key]), key
 
 
 def _pair_transform(seq, i):

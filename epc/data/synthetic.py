@@ -3,23 +3,37 @@
 A camera drives along a road (ground plane with lane markings) between building
 facades at varying distances, past parked cars and poles, among independently
 moving cars, under a far sky. Textures are fixed to surfaces (multi-scale value
-noise, stripes, per-object colours) with Lambert shading, so photometric
-matching works. Everything is ray-cast in torch: the ground analytically, every
-box (buildings, cars, poles) with the slab test restricted to the rectangle of
-the image it projects to, so the cost follows the boxes' screen area.
+noise, stripes, per-object colours; object-local, so they move with the moving
+cars) with Lambert shading, so photometric matching works.
+
+Everything is ray-cast with vectorised numpy (and a few torch calls): the ground
+analytically, every box (buildings, cars, poles) with the slab test restricted to
+the rectangle of the image it projects to. The camera only yaws, so a ray's x and z
+directions depend on its column and its y direction on its row: each box's slab test
+splits into terms per (box, column) and per (box, row), tabulated for all boxes at
+once, and a box costs a handful of broadcast numpy calls on its rectangle. Shading
+reads a hit's texture column, window column, light and colour from its (box, column)
+entry and computes per sample only what varies with the height on the face. Images
+are the mean of 2 x 2 sub-pixel samples (``supersampling``); depth, flows, occlusion
+and the moving mask are computed exactly at the pixel centres. Work is done in bands
+that stay in the core's cache, frames on RENDER_THREADS threads (numpy releases the
+GIL), torch's own threads pinned to one meanwhile. The output is deterministic for a
+seed (and independent of the thread count) and cached by every generation parameter
+plus CACHE_VERSION.
 
 World frame: x right, y down, z forward at the start; the ground is y = +1.65 m
 (KITTI's camera height). Camera-to-world poses; intrinsics KITTI-like scaled to
 the resolution (fx = 0.58 W, fy = 1.92 H, centre at the image centre).
 """
+import contextlib
 import hashlib
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 CAMERA_HEIGHT = 1.65
 STEREO_BASELINE = 0.54
@@ -176,7 +190,7 @@ class View:
     dy: np.ndarray        # (H,) ray direction y per row
     dz: np.ndarray        # (W,) ray direction z per column (1 in the camera: t is the depth)
     depth: np.ndarray     # (H, W) float32 camera z of the nearest hit (SKY_DEPTH on the sky)
-    entry: np.ndarray     # (H, W) int32, see above
+    entry: np.ndarray     # (H, W) int64, see above
     id_row: np.ndarray    # (H,) int32 GROUND_ID or SKY_ID: what a row sees where no box is
     ground_from: int      # the first row that can see the ground
     box: np.ndarray       # per column-table entry (entry 0 a dummy): the box index,
@@ -214,7 +228,8 @@ def cast(pose, K, height, width, lo, hi, boxes, scale=1):
     of its rectangle, in index order with a strict depth test (so ties go to the lower index).
     The slab test splits into terms per (box, column) (the x and z slabs) and per (box, row)
     (the y slab), tabulated for all boxes at once, so a box costs a handful of numpy calls on
-    its rectangle: a broadcast max and min, three compares, two masked copies.
+    its rectangle (a broadcast max, two mins, a compare, two masked copies), all in cache.
+    Bit-identical to a per-pixel slab test of every box in index order.
     """
     if not _upright(pose):
         raise ValueError("cast: the camera must be upright (yaw only), as make_world's are")
@@ -229,7 +244,7 @@ def cast(pose, K, height, width, lo, hi, boxes, scale=1):
     t_ground = (_F(CAMERA_HEIGHT) - c[1]) / np.maximum(dy, _F(1e-6))
     ground = (dy > _F(1e-6)) & (t_ground < _F(SKY_DEPTH))
     depth = np.repeat(np.where(ground, t_ground, _F(SKY_DEPTH))[:, None], Ws, 1)
-    entry = np.zeros((Hs, Ws), np.int32)
+    entry = np.zeros((Hs, Ws), np.int64)
     index, rects = boxes
     V = len(index)
     r0, r1, c0, c1 = (rects * scale).T
@@ -248,7 +263,7 @@ def cast(pose, K, height, width, lo, hi, boxes, scale=1):
     axis_xz = np.where(near_x >= near_z, 0, 2).astype(np.int32)     # the first axis on ties, as argmax
     # The y slab wins (a top or bottom face) if its entry distance is the largest, z losing ties.
     y_beats = np.where(axis_xz == 0, near_xz, np.nextafter(near_xz, _F(-np.inf)))
-    code = np.arange(1, len(col_box) + 1, dtype=np.int32)
+    code = np.arange(1, len(col_box) + 1, dtype=np.int64)
     # Row table: per (box, row of its rectangle) the y slab.
     h = r1 - r0
     row_start = np.cumsum(h) - h
@@ -352,10 +367,13 @@ def _image(view, lo, colours, building, seed, s):
     textures fixed to each surface (object-local for boxes, whose min corners at this frame
     are lo), Lambert shading, a sky gradient — and averaged over each pixel's s x s samples.
 
-    Box hits are shaded from the column tables: a side hit's surface coordinate u (its texel
-    column, window column) and its light are properties of its (box, column) entry, so per
-    sample only the height coordinate v is computed; the few top-face hits are shaded on their
-    own, the ground only where it is seen. Rows are shaded in bands of about _BAND samples."""
+    Box hits are shaded from the column tables: a side hit's surface coordinate u (so its
+    texel column and window column), its light and its box's colour, origin and pattern are
+    properties of its (box, column) entry, fetched for a band's samples by one index_select of
+    a 9-row table; per sample only the height coordinate v and what follows from it are
+    computed. The few top-face hits are shaded on their own, the ground only where it is seen.
+    Rows are shaded in bands of about _BAND samples. Every operation is the old per-sample
+    shader's, in the same order, so the result is bit-identical to shading every sample."""
     Hs, Ws = view.shape
     tex = _texture(seed).numpy()
     c, dx, dy, dz = view.centre, view.dx, view.dy, view.dz
@@ -365,15 +383,18 @@ def _image(view, lo, colours, building, seed, s):
     d_e = np.where(np.isfinite(view.near_xz), view.near_xz, _F(0))
     x_e, z_e = c[0] + dx[col] * d_e, c[2] + dz[col] * d_e
     u_e = np.where(axis == 0, z_e - lo_e[:, 2], x_e - lo_e[:, 0])
-    iu_e = np.floor((u_e * _F(2.0) + _F(101)) * _F(8)).astype(np.int64) & _MASK
     is_building = building[box]
-    window_from = np.where(is_building & (_remainder(u_e, 2.5) > _F(1.4)), _F(1.6), _F(np.inf))
-    stripe_below = np.where(is_building, _F(-np.inf), _F(0.08))
-    period = np.where(is_building, _F(3.0), _F(0.5))
+    # Per-entry properties as the rows of one table: a single index_select per band fetches all.
+    table = np.empty((9, len(box)), _F)
+    table[0] = lo_e[:, 1]                                                   # v's origin
+    table[1].view(np.int32)[:] = np.floor((u_e * _F(2.0) + _F(101)) * _F(8)).astype(np.int32) & _MASK
+    table[2] = np.where(is_building, _F(3.0), _F(0.5))                      # pattern period
+    table[3] = np.where(is_building & (_remainder(u_e, 2.5) > _F(1.4)), _F(1.6), _F(np.inf))  # windows above
+    table[4] = np.where(is_building, _F(-np.inf), _F(0.08))                 # stripes below
+    table[5] = _LAMBERT[axis]
+    table[6:] = colours[box].T
+    table = torch.from_numpy(table)
     columns = np.tile(np.arange(Ws), max(1, _BAND // (Ws * s)) * s)     # column of each sample of a band
-    light_e = _LAMBERT[axis]
-    rgb_e = colours[box].T.copy()
-    lo_y = lo_e[:, 1].copy()
     sky_rows = torch.linspace(0, 1, Hs).numpy()      # torch's float32 linspace
     sky = np.stack([_F(0.55) + _F(0.2) * sky_rows, _F(0.7) + _F(0.15) * sky_rows, _F(0.95) - _F(0.05) * sky_rows])
     H, W = Hs // s, Ws // s
@@ -381,21 +402,20 @@ def _image(view, lo, colours, building, seed, s):
     band = max(1, _BAND // (Ws * s)) * s
     for r0 in range(0, Hs, band):
         r1 = min(Hs, r0 + band)
-        n = (r1 - r0) * Ws
         depth, entry = view.depth[r0:r1], view.entry[r0:r1]
-        e = (entry & (TOP_FACE - 1)).reshape(-1).astype(np.intp)    # (np.take is slow with int32)
-        y = c[1] + dy[r0:r1, None] * depth
-        v = (y - lo_y.take(e).reshape(r1 - r0, Ws)).reshape(-1)
-        t = np.floor((v * _F(2.0)) * _F(8)).astype(np.int64)
+        e = (entry & (TOP_FACE - 1)).reshape(-1)
+        lo_y, iu, period, window_from, stripe_below, light, *rgb = table.index_select(1, torch.from_numpy(e)).numpy()
+        v = (c[1] + dy[r0:r1, None] * depth).reshape(-1)
+        v -= lo_y
+        t = np.floor(v * _F(16)).astype(np.int64)     # (v * 2) * 8, exactly
         t &= _MASK
         t <<= 9
-        t += iu_e.take(e)
+        t += iu.view(np.int32)
         texel = tex.take(t)
         texel *= _F(0.45)
         texel += _F(0.55)
-        stripe = _remainder(v, period.take(e))
-        dim = np.where(stripe > window_from.take(e), _F(0.35), np.where(stripe < stripe_below.take(e), _F(0.5), _F(1.0)))
-        light = light_e.take(e)
+        stripe = _remainder(v, period)
+        dim = np.where(stripe > window_from, _F(0.35), np.where(stripe < stripe_below, _F(0.5), _F(1.0)))
         top = np.flatnonzero(entry.reshape(-1) >= TOP_FACE)
         if len(top):     # top faces: both surface coordinates vary
             et, dt = e[top], depth.reshape(-1)[top]
@@ -410,15 +430,14 @@ def _image(view, lo, colours, building, seed, s):
             dim[top] = np.where(windows, _F(0.35), np.where(stripes, _F(0.5), _F(1.0)))
             light[top] = _LAMBERT[1]
         out = np.empty((3, r1 - r0, Ws), _F)
-        off_box = entry <= 0
+        g0 = min(max(view.ground_from, r0), r1)      # rows [r0, g0) see the sky, the rest the ground
+        sky_seen = entry[:g0 - r0] <= 0
         for k in range(3):
-            lit = out[k].reshape(-1)
-            np.take(rgb_e[k], e, out=lit)    # ((colour * texel) * dim) * light
-            lit *= texel
+            lit = out[k].reshape(-1)              # ((colour * texel) * dim) * light
+            np.multiply(rgb[k], texel, out=lit)
             lit *= dim
             lit *= light
-            np.copyto(out[k], sky[k, r0:r1, None], where=off_box)
-        g0 = max(view.ground_from, r0)
+            np.copyto(out[k, :g0 - r0], sky[k, r0:g0, None], where=sky_seen)
         if g0 < r1:      # the ground, where seen
             seen = np.flatnonzero((entry[g0 - r0:] == 0) & (view.id_row[g0:r1, None] == GROUND_ID))
             cols = columns.take(seen)
@@ -442,10 +461,10 @@ def _image(view, lo, colours, building, seed, s):
                 out[k].reshape(-1)[seen] = tone
         # Pixel means: the window's samples summed in row-major order, over s * s (as avg_pool2d).
         # (Every sample lies in [0, 1] by construction, so clipping after pooling changes nothing.)
-        total = out[:, 0::s, 0::s].copy()
+        total = out[:, 0::s, 0::s] + out[:, 0::s, 1::s] if s > 1 else out.copy()
         for i in range(s):
             for j in range(s):
-                if i or j:
+                if i * s + j > 1:
                     total += out[:, i::s, j::s]
         if s > 1:
             total /= _F(s * s)
@@ -457,6 +476,19 @@ def _image(view, lo, colours, building, seed, s):
 # ----------------------------------------------------------------------------- sequences
 
 CACHE_VERSION = 2   # part of the cache key: bump whenever the rendered output changes
+RENDER_THREADS = min(2, os.cpu_count() or 1)   # frames rendered at once (numpy releases the GIL)
+
+
+@contextlib.contextmanager
+def _torch_threads(n):
+    """torch's intra-op threads set to n meanwhile: the few torch calls here are small, and
+    OpenMP threads spinning at barriers cost far more than they bring on a busy machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _render_view(pose, K, height, width, lo, hi, colours, building, seed, samples, centre=True):
@@ -478,17 +510,16 @@ def _render_view(pose, K, height, width, lo, hi, colours, building, seed, sample
     return _hits(cast(pose, K_n, height, width, lo_n, hi_n, boxes)), image
 
 
-def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, occlusion=True):
-    """Flow (2, H, W) from view a to view b (the object motion between them is velocity *
-    step), and, if asked, occlusion (1, H, W): 1 where a pixel of a is hidden in b or leaves
-    the image. numpy; pose_b and K torch."""
+def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, flow, occlusion=None):
+    """Writes the flow (2, H, W) from view a to view b (the object motion between them is
+    velocity * step) into flow and, if given, the occlusion (1, H, W) into occlusion: 1 where a
+    pixel of a is hidden in b or leaves the image. numpy; pose_b and K torch."""
     H, W = hits_a.depth.shape
-    ids_a = hits_a.ids.astype(np.intp)
     moved = []
     for k in range(3):     # world points moved with their objects
         p = hits_a.points[k]
         if velocities[:, k].any():
-            p = p + np.concatenate([np.zeros(2, _F), velocities[:, k] * _F(step)]).take(ids_a + 1)
+            p = p + np.concatenate([np.zeros(2, _F), velocities[:, k] * _F(step)]).take(hits_a.ids + 1)
         moved.append(torch.from_numpy(np.ascontiguousarray(p)))
     mx, my, mz = moved
     world_to_cam = torch.linalg.inv(pose_b)
@@ -508,15 +539,16 @@ def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, occlusion=True):
     z = np.maximum(cz, _F(1e-3))
     u = Kn[0, 0] * cx / z + Kn[0, 2]
     v = Kn[1, 1] * cy / z + Kn[1, 2]
-    flow = np.stack([u - np.arange(W, dtype=_F), v - np.arange(H, dtype=_F)[:, None]])
-    if not occlusion:
-        return flow, None
+    np.subtract(u, np.arange(W, dtype=_F), out=flow[0])
+    np.subtract(v, np.arange(H, dtype=_F)[:, None], out=flow[1])
+    if occlusion is None:
+        return
     inside = (u >= 0) & (u <= _F(W - 1)) & (v >= 0) & (v <= _F(H - 1)) & (cz > _F(1e-3))
     seen = np.clip(np.round(v), 0, H - 1).astype(np.intp) * W + np.clip(np.round(u), 0, W - 1).astype(np.intp)
     seen_depth, seen_id = hits_b.depth.take(seen), hits_b.ids.take(seen)
     visible = inside & ((seen_id == hits_a.ids) | (np.abs(seen_depth - cz) < _F(0.03) * cz + _F(0.05)))
     visible &= cz <= seen_depth * _F(1.03) + _F(0.1)
-    return flow, (~visible).astype(_F)[None]
+    np.logical_not(visible, out=occlusion[0], casting="unsafe")
 
 
 def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
@@ -561,36 +593,43 @@ def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
     right_offset = torch.eye(4)
     right_offset[0, 3] = STEREO_BASELINE
     K_both = (K, K.numpy())
-    images = np.empty((num_frames, 3, height, width), _F)
-    images_right = np.empty((num_frames, 3, height, width), _F) if opts.stereo else None
-    hits = []
-    for i in range(num_frames):
+    v = velocities.numpy()
+    N, H, W = num_frames, height, width
+    images = np.empty((N, 3, H, W), _F)
+    images_right = np.empty((N, 3, H, W), _F) if opts.stereo else None
+    depth, moving = np.empty((N, 1, H, W), _F), np.empty((N, 1, H, W), _F)
+    forward, backward = np.empty((N - 1, 2, H, W), _F), np.empty((N - 1, 2, H, W), _F)
+    occlusion = np.empty((N - 1, 1, H, W), _F)
+    hits = [None] * N
+
+    def frame(i):
         lo_i, hi_i = lo + velocities * i, hi + velocities * i
         scene = ((lo_i, lo_i.numpy()), (hi_i, hi_i.numpy()), colours, building, seed, opts.supersampling)
-        centre, images[i] = _render_view((poses[i], poses[i].numpy()), K_both, height, width, *scene)
-        hits.append(centre)
+        hits[i], images[i] = _render_view((poses[i], poses[i].numpy()), K_both, H, W, *scene)
+        depth[i, 0] = hits[i].depth
+        moving[i, 0] = moving_box.take(hits[i].ids + 1)
         if opts.stereo:
             right = poses[i] @ right_offset
-            images_right[i] = _render_view((right, right.numpy()), K_both, height, width, *scene, centre=False)[1]
-    v = velocities.numpy()
-    forward, backward, occlusion = [], [], []
-    for i in range(num_frames - 1):
-        f, occ = _flow_between(hits[i], poses[i + 1], K, v, 1.0, hits[i + 1])
-        forward.append(f)
-        occlusion.append(occ)
-        backward.append(_flow_between(hits[i + 1], poses[i], K, v, -1.0, hits[i], occlusion=False)[0])
-    ids = np.stack([h.ids for h in hits])
-    out = {
-        "images": torch.from_numpy(images),
-        "depth": torch.from_numpy(np.stack([h.depth for h in hits])[:, None]),
-        "K": K,
-        "poses": poses,
-        "baseline": torch.tensor(STEREO_BASELINE),
-        "flow_forward": torch.from_numpy(np.stack(forward)),
-        "flow_backward": torch.from_numpy(np.stack(backward)),
-        "occlusion": torch.from_numpy(np.stack(occlusion)),
-        "moving_mask": torch.from_numpy(moving_box.take(ids + 1).astype(_F)[:, None]),
-    }
+            images_right[i] = _render_view((right, right.numpy()), K_both, H, W, *scene, centre=False)[1]
+
+    def flows(i):
+        _flow_between(hits[i], poses[i + 1], K, v, 1.0, hits[i + 1], forward[i], occlusion[i])
+        _flow_between(hits[i + 1], poses[i], K, v, -1.0, hits[i], backward[i])
+
+    _texture(seed)
+    with _torch_threads(1):
+        if RENDER_THREADS > 1:
+            with ThreadPoolExecutor(RENDER_THREADS) as pool:
+                list(pool.map(frame, range(N)))
+                list(pool.map(flows, range(N - 1)))
+        else:
+            for i in range(N):
+                frame(i)
+            for i in range(N - 1):
+                flows(i)
+    out = {"images": images, "depth": depth, "K": K, "poses": poses, "baseline": torch.tensor(STEREO_BASELINE),
+           "flow_forward": forward, "flow_backward": backward, "occlusion": occlusion, "moving_mask": moving}
+    out = {k: torch.from_numpy(a) if isinstance(a, np.ndarray) else a for k, a in out.items()}
     if opts.stereo:
         out["images_right"] = torch.from_numpy(images_right)
     if key is not None:
