@@ -190,7 +190,7 @@ class View:
     dy: np.ndarray        # (H,) ray direction y per row
     dz: np.ndarray        # (W,) ray direction z per column (1 in the camera: t is the depth)
     depth: np.ndarray     # (H, W) float32 camera z of the nearest hit (SKY_DEPTH on the sky)
-    entry: np.ndarray     # (H, W) int64, see above
+    entry: np.ndarray     # (H, W) int32, see above
     id_row: np.ndarray    # (H,) int32 GROUND_ID or SKY_ID: what a row sees where no box is
     ground_from: int      # the first row that can see the ground
     box: np.ndarray       # per column-table entry (entry 0 a dummy): the box index,
@@ -244,7 +244,7 @@ def cast(pose, K, height, width, lo, hi, boxes, scale=1):
     t_ground = (_F(CAMERA_HEIGHT) - c[1]) / np.maximum(dy, _F(1e-6))
     ground = (dy > _F(1e-6)) & (t_ground < _F(SKY_DEPTH))
     depth = np.repeat(np.where(ground, t_ground, _F(SKY_DEPTH))[:, None], Ws, 1)
-    entry = np.zeros((Hs, Ws), np.int64)
+    entry = np.zeros((Hs, Ws), np.int32)
     index, rects = boxes
     V = len(index)
     r0, r1, c0, c1 = (rects * scale).T
@@ -263,7 +263,7 @@ def cast(pose, K, height, width, lo, hi, boxes, scale=1):
     axis_xz = np.where(near_x >= near_z, 0, 2).astype(np.int32)     # the first axis on ties, as argmax
     # The y slab wins (a top or bottom face) if its entry distance is the largest, z losing ties.
     y_beats = np.where(axis_xz == 0, near_xz, np.nextafter(near_xz, _F(-np.inf)))
-    code = np.arange(1, len(col_box) + 1, dtype=np.int64)
+    code = np.arange(1, len(col_box) + 1, dtype=np.int32)
     # Row table: per (box, row of its rectangle) the y slab.
     h = r1 - r0
     row_start = np.cumsum(h) - h
@@ -394,9 +394,40 @@ def _image(view, lo, colours, building, seed, s):
     table[5] = _LAMBERT[axis]
     table[6:] = colours[box].T
     table = torch.from_numpy(table)
-    columns = np.tile(np.arange(Ws), max(1, _BAND // (Ws * s)) * s)     # column of each sample of a band
     sky_rows = torch.linspace(0, 1, Hs).numpy()      # torch's float32 linspace
     sky = np.stack([_F(0.55) + _F(0.2) * sky_rows, _F(0.7) + _F(0.15) * sky_rows, _F(0.95) - _F(0.05) * sky_rows])
+    flat_depth, flat_entry = view.depth.reshape(-1), view.entry.reshape(-1)
+    # Top faces (few): both surface coordinates vary; shaded for the whole view at once.
+    top = np.flatnonzero(flat_entry >= TOP_FACE)
+    if len(top):
+        et, dt = flat_entry[top] & (TOP_FACE - 1), flat_depth[top]
+        ct = top % Ws
+        lt = lo_e[et]
+        u = (c[0] + dx[ct] * dt) - lt[:, 0]
+        vt = (c[2] + dz[ct] * dt) - lt[:, 2]
+        bt = is_building[et]
+        top_texel = _F(0.55) + _F(0.45) * tex.take(_texel_index(u * _F(2.0) + _F(101), vt * _F(2.0)))
+        top_dim = np.ones(len(top), _F)
+        np.copyto(top_dim, _F(0.5), where=~bt & (_remainder(vt, 0.5) < _F(0.08)))
+        np.copyto(top_dim, _F(0.35), where=bt & (_remainder(u, 2.5) > _F(1.4)) & (_remainder(vt, 3.0) > _F(1.6)))
+    # The ground, where seen (rows from ground_from on, no box): shaded for the whole view at once.
+    g = view.ground_from
+    seen = np.flatnonzero(view.entry[g:] == 0) + g * Ws
+    t_g, cols = flat_depth[seen], seen % Ws
+    x, z = c[0] + dx[cols] * t_g, c[2] + dz[cols] * t_g
+    ax = np.abs(x)
+    road = ax < _F(ROAD_HALF_WIDTH)
+    tone = tex.take(_texel_index(np.where(road, x * _F(1.5), x * _F(0.7) + _F(37)),
+                                 np.where(road, z * _F(1.5), z * _F(0.7))))
+    tone = np.where(road, _F(0.28) + _F(0.25) * tone, _F(0.5) + _F(0.3) * tone)
+    pavement = np.flatnonzero(~road)     # tiles: joints every 1.2 m off the road
+    xp, zp = x[pavement], z[pavement]
+    tiles = (_remainder(zp, 1.2) < _F(0.06)) | (_remainder(xp, 1.2) < _F(0.06))
+    tone[pavement[tiles]] *= _F(0.6)
+    centre = np.flatnonzero(ax < _F(0.08))     # the dashed centre line and the edge lines
+    tone[centre[_remainder(z[centre], 6.0) < _F(3.0)]] = _F(0.92)
+    tone[np.abs(ax - _F(ROAD_HALF_WIDTH - 0.15)) < _F(0.08)] = _F(0.92)
+    tone *= _F(_GROUND_LIGHT)
     H, W = Hs // s, Ws // s
     image = np.empty((3, H, W), _F)
     band = max(1, _BAND // (Ws * s)) * s
@@ -415,20 +446,13 @@ def _image(view, lo, colours, building, seed, s):
         texel *= _F(0.45)
         texel += _F(0.55)
         stripe = _remainder(v, period)
-        dim = np.where(stripe > window_from, _F(0.35), np.where(stripe < stripe_below, _F(0.5), _F(1.0)))
-        top = np.flatnonzero(entry.reshape(-1) >= TOP_FACE)
-        if len(top):     # top faces: both surface coordinates vary
-            et, dt = e[top], depth.reshape(-1)[top]
-            ct = columns.take(top)
-            lt = lo_e[et]
-            u = (c[0] + dx[ct] * dt) - lt[:, 0]
-            vt = (c[2] + dz[ct] * dt) - lt[:, 2]
-            bt = is_building[et]
-            windows = bt & (_remainder(u, 2.5) > _F(1.4)) & (_remainder(vt, 3.0) > _F(1.6))
-            stripes = ~bt & (_remainder(vt, 0.5) < _F(0.08))
-            texel[top] = _F(0.55) + _F(0.45) * tex.take(_texel_index(u * _F(2.0) + _F(101), vt * _F(2.0)))
-            dim[top] = np.where(windows, _F(0.35), np.where(stripes, _F(0.5), _F(1.0)))
-            light[top] = _LAMBERT[1]
+        dim = np.ones(len(v), _F)
+        np.copyto(dim, _F(0.5), where=stripe < stripe_below)
+        np.copyto(dim, _F(0.35), where=stripe > window_from)
+        t0, t1 = np.searchsorted(top, (r0 * Ws, r1 * Ws))
+        if t1 > t0:
+            at = top[t0:t1] - r0 * Ws
+            texel[at], dim[at], light[at] = top_texel[t0:t1], top_dim[t0:t1], _LAMBERT[1]
         out = np.empty((3, r1 - r0, Ws), _F)
         g0 = min(max(view.ground_from, r0), r1)      # rows [r0, g0) see the sky, the rest the ground
         sky_seen = entry[:g0 - r0] <= 0
@@ -438,27 +462,9 @@ def _image(view, lo, colours, building, seed, s):
             lit *= dim
             lit *= light
             np.copyto(out[k, :g0 - r0], sky[k, r0:g0, None], where=sky_seen)
-        if g0 < r1:      # the ground, where seen
-            seen = np.flatnonzero((entry[g0 - r0:] == 0) & (view.id_row[g0:r1, None] == GROUND_ID))
-            cols = columns.take(seen)
-            t_g = depth[g0 - r0:].reshape(-1)[seen]
-            x, z = c[0] + dx[cols] * t_g, c[2] + dz[cols] * t_g
-            ax = np.abs(x)
-            road = ax < _F(ROAD_HALF_WIDTH)
-            tone = tex.take(_texel_index(np.where(road, x * _F(1.5), x * _F(0.7) + _F(37)),
-                                         np.where(road, z * _F(1.5), z * _F(0.7))))
-            tone = np.where(road, _F(0.28) + _F(0.25) * tone, _F(0.5) + _F(0.3) * tone)
-            pavement = np.flatnonzero(~road)     # tiles: joints every 1.2 m off the road
-            xp, zp = x[pavement], z[pavement]
-            tiles = (_remainder(zp, 1.2) < _F(0.06)) | (_remainder(xp, 1.2) < _F(0.06))
-            tone[pavement[tiles]] *= _F(0.6)
-            centre = np.flatnonzero(ax < _F(0.08))     # the dashed centre line and the edge lines
-            tone[centre[_remainder(z[centre], 6.0) < _F(3.0)]] = _F(0.92)
-            tone[np.abs(ax - _F(ROAD_HALF_WIDTH - 0.15)) < _F(0.08)] = _F(0.92)
-            tone *= _F(_GROUND_LIGHT)
-            seen += (g0 - r0) * Ws
-            for k in range(3):
-                out[k].reshape(-1)[seen] = tone
+        s0, s1 = np.searchsorted(seen, (r0 * Ws, r1 * Ws))
+        for k in range(3):
+            out[k].reshape(-1)[seen[s0:s1] - r0 * Ws] = tone[s0:s1]
         # Pixel means: the window's samples summed in row-major order, over s * s (as avg_pool2d).
         # (Every sample lies in [0, 1] by construction, so clipping after pooling changes nothing.)
         total = out[:, 0::s, 0::s] + out[:, 0::s, 1::s] if s > 1 else out.copy()
