@@ -16,10 +16,12 @@ reads a hit's texture column, window column, light and colour from its (box, col
 entry and computes per sample only what varies with the height on the face. Images
 are the mean of 2 x 2 sub-pixel samples (``supersampling``); depth, flows, occlusion
 and the moving mask are computed exactly at the pixel centres. Work is done in bands
-that stay in the core's cache, frames on RENDER_THREADS threads (numpy releases the
-GIL), torch's own threads pinned to one meanwhile. The output is deterministic for a
-seed (and independent of the thread count) and cached by every generation parameter
-plus CACHE_VERSION.
+that stay in the core's cache, torch's own threads pinned to one meanwhile (OpenMP
+threads spinning at barriers cost more than they bring on a shared machine), frames
+optionally on RENDER_THREADS threads. The output is deterministic for a seed (and
+independent of the thread count) and cached by every generation parameter plus
+CACHE_VERSION. 128x416 with 2 x 2 supersampling: about 60 frames/s on one core of this
+project's machine (README, Data).
 
 World frame: x right, y down, z forward at the start; the ground is y = +1.65 m
 (KITTI's camera height). Camera-to-world poses; intrinsics KITTI-like scaled to
@@ -482,7 +484,10 @@ def _image(view, lo, colours, building, seed, s):
 # ----------------------------------------------------------------------------- sequences
 
 CACHE_VERSION = 2   # part of the cache key: bump whenever the rendered output changes
-RENDER_THREADS = min(2, os.cpu_count() or 1)   # frames rendered at once (numpy releases the GIL)
+# Frames rendered at once, on threads (numpy releases the GIL; the output does not depend on it).
+# 1: on this project's shared 2-core machine a second thread measured no faster (the other core
+# is rarely free); 2 pays on an idle multi-core machine.
+RENDER_THREADS = 1
 
 
 @contextlib.contextmanager
@@ -622,8 +627,8 @@ def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
         _flow_between(hits[i], poses[i + 1], K, v, 1.0, hits[i + 1], forward[i], occlusion[i])
         _flow_between(hits[i + 1], poses[i], K, v, -1.0, hits[i], backward[i])
 
-    _texture(seed)
     with _torch_threads(1):
+        _texture(seed)
         if RENDER_THREADS > 1:
             with ThreadPoolExecutor(RENDER_THREADS) as pool:
                 list(pool.map(frame, range(N)))
@@ -693,17 +698,19 @@ class SyntheticSnippets(torch.utils.data.Dataset):
 
 
 def benchmark(height=128, width=416, frames=20, **options):
-    """Frames per second of render_sequence (no cache), in this process."""
+    """(wall-clock, CPU-time) frames per second of render_sequence (no cache), in this process.
+    On a shared machine the CPU-time figure is the one to compare with an idle machine's."""
     import time
 
     render_sequence(0, 2, height, width, **options)  # warm-up: textures, allocator
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     render_sequence(1, frames, height, width, **options)
-    return frames / (time.perf_counter() - start)
+    return frames / (time.perf_counter() - start), frames / (time.process_time() - cpu)
 
 
 if __name__ == "__main__":
     for ss in (2, 1):
         for stereo in (False, True):
-            fps = benchmark(supersampling=ss, stereo=stereo)
-            print(f"render_sequence 128x416, supersampling {ss}x{ss}, stereo {stereo}: {fps:.1f} frames/s")
+            wall, cpu = benchmark(supersampling=ss, stereo=stereo)
+            print(f"render_sequence 128x416, supersampling {ss}x{ss}, stereo {stereo}: {wall:.1f} frames/s "
+                  f"({cpu:.1f} per CPU second)")
