@@ -31,6 +31,8 @@ import time
 
 import torch
 
+from .models import INPUT_MULTIPLE
+
 STAGES = {"1": "1_depth_motion", "2": "2_flow", "3a": "3a_depth_round1", "3b": "3b_flow_round1"}
 OPERATORS = ("warp", "splat", "cost_volume", "rigid_flow")
 
@@ -195,7 +197,7 @@ def print_result(r):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=["step"], help="what to benchmark (step: one training step per stage)")
-    parser.add_argument("--sizes", nargs="+", default=["128x416", "256x832"], help="HxW, multiples of 64")
+    parser.add_argument("--sizes", nargs="+", default=["128x416", "256x832"], help="HxW, multiples of 8")
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     parser.add_argument("--stages", nargs="+", default=list(STAGES), choices=list(STAGES))
     parser.add_argument("--repeats", type=int, default=3)
@@ -210,8 +212,8 @@ def main(argv=None):
             h, w = (int(v) for v in s.lower().split("x"))
         except ValueError:
             parser.error(f"--sizes: expected HxW such as 128x416, got {s!r}")
-        if h % 64 or w % 64:
-            parser.error(f"--sizes: {s}: height and width must be multiples of 64 (PWC-Net's 6 levels)")
+        if h % INPUT_MULTIPLE or w % INPUT_MULTIPLE:
+            parser.error(f"--sizes: {s}: height and width must be multiples of {INPUT_MULTIPLE} (the networks' inputs)")
         sizes.append((h, w))
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")

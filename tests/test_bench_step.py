@@ -35,6 +35,6 @@ def test_step_benchmark_cli_writes_json(tmp_path):
 
 
 def test_step_benchmark_rejects_bad_sizes():
-    p = subprocess.run([sys.executable, "-m", "epc.bench", "step", "--sizes", "100x200"], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "epc.bench", "step", "--sizes", "100x204"], capture_output=True,
                        text=True)
-    assert p.returncode == 2 and "multiples of 64" in p.stderr
+    assert p.returncode == 2 and "multiples of 8" in p.stderr
