@@ -20,8 +20,8 @@ that stay in the core's cache, torch's own threads pinned to one meanwhile (Open
 threads spinning at barriers cost more than they bring on a shared machine), frames
 optionally on RENDER_THREADS threads. The output is deterministic for a seed (and
 independent of the thread count) and cached by every generation parameter plus
-CACHE_VERSION. 128x416 with 2 x 2 supersampling: about 60 frames/s on one core of this
-project's machine (README, Data).
+CACHE_VERSION. At 128x416 with 2 x 2 supersampling it is about 6x the previous per-box torch
+renderer (README, Data, has the measurements).
 
 World frame: x right, y down, z forward at the start; the ground is y = +1.65 m
 (KITTI's camera height). Camera-to-world poses; intrinsics KITTI-like scaled to
@@ -311,39 +311,35 @@ def _hits(view):
     return Hits(depth, ids, points)
 
 
-_EDGES = torch.tensor([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
-_CORNER_BITS = torch.tensor([[(k >> 2) & 1, (k >> 1) & 1, k & 1] for k in range(8)], dtype=torch.bool)
+_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
+_CORNER_BITS = np.array([[(k >> 2) & 1, (k >> 1) & 1, k & 1] for k in range(8)], dtype=bool)
 
 
 def screen_rectangles(lo, hi, pose, K, height, width, near=0.1, max_depth=SKY_DEPTH):
     """(box indices (V,), rectangles (V, 4) as r0, r1, c0, c1) of the boxes in view: the pixel
-    rectangle covered by each box's projection after clipping it at the near plane. All boxes
-    at once."""
-    corners = torch.where(_CORNER_BITS, hi.unsqueeze(1), lo.unsqueeze(1))            # (B, 8, 3)
-    world_to_cam = torch.linalg.inv(pose)
+    rectangle covered by each box's projection after clipping it at the near plane, with a
+    margin. All boxes at once (numpy float32; pose (4, 4) and K numpy)."""
+    corners = np.where(_CORNER_BITS, hi[:, None], lo[:, None])                          # (B, 8, 3)
+    world_to_cam = torch.linalg.inv(torch.from_numpy(pose)).numpy()
     cam = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
     a, b = cam[:, _EDGES[:, 0]], cam[:, _EDGES[:, 1]]                                   # (B, 12, 3)
-    s = ((near - a[..., 2]) / (b[..., 2] - a[..., 2] + 1e-12)).clamp(0, 1).unsqueeze(-1)
+    s = np.clip((_F(near) - a[..., 2]) / (b[..., 2] - a[..., 2] + _F(1e-12)), 0, 1)[..., None]
     crossing = a + s * (b - a)
-    crosses = (a[..., 2] - near) * (b[..., 2] - near) < 0
-    points = torch.cat([cam, crossing], 1)                                              # (B, 20, 3)
-    usable = torch.cat([cam[..., 2] > near, crosses], 1)
-    z = points[..., 2].clamp(min=near)
+    crosses = (a[..., 2] - _F(near)) * (b[..., 2] - _F(near)) < 0
+    points = np.concatenate([cam, crossing], 1)                                         # (B, 20, 3)
+    usable = np.concatenate([cam[..., 2] > _F(near), crosses], 1)
+    z = np.maximum(points[..., 2], _F(near))
     u = K[0, 0] * points[..., 0] / z + K[0, 2]
     v = K[1, 1] * points[..., 1] / z + K[1, 2]
-    big = torch.tensor(1e9)
-    umin = torch.where(usable, u, big).min(1).values
-    umax = torch.where(usable, u, -big).max(1).values
-    vmin = torch.where(usable, v, big).min(1).values
-    vmax = torch.where(usable, v, -big).max(1).values
-    c0 = (umin.floor() - 1).clamp(0, width)
-    c1 = (umax.ceil() + 2).clamp(0, width)
-    r0 = (vmin.floor() - 1).clamp(0, height)
-    r1 = (vmax.ceil() + 2).clamp(0, height)
-    nearest = torch.where(usable[:, :8], cam[..., 2], big).min(1).values
+    big = _F(1e9)
+    c0 = np.clip(np.floor(np.where(usable, u, big).min(1)) - 1, 0, width)
+    c1 = np.clip(np.ceil(np.where(usable, u, -big).max(1)) + 2, 0, width)
+    r0 = np.clip(np.floor(np.where(usable, v, big).min(1)) - 1, 0, height)
+    r1 = np.clip(np.ceil(np.where(usable, v, -big).max(1)) + 2, 0, height)
+    nearest = np.where(usable[:, :8], cam[..., 2], big).min(1)
     visible = usable.any(1) & (c0 < c1) & (r0 < r1) & (nearest < max_depth)
-    index = torch.nonzero(visible).flatten()
-    return index, torch.stack([r0, r1, c0, c1], 1).long().index_select(0, index)
+    index = np.flatnonzero(visible)
+    return index, np.stack([r0, r1, c0, c1], 1).astype(np.int64)[index]
 
 
 SUN = torch.tensor([0.35, -0.85, 0.4]) / math.sqrt(0.35 ** 2 + 0.85 ** 2 + 0.4 ** 2)
@@ -503,22 +499,20 @@ def _torch_threads(n):
 
 
 def _render_view(pose, K, height, width, lo, hi, colours, building, seed, samples, centre=True):
-    """(centre hits or None, anti-aliased image (3, H, W)) of a view (numpy in and out, except
-    pose, K, lo, hi also as torch tensors for the screen rectangles): the image is the mean of
-    samples x samples sub-pixel casts; for odd `samples` the centre sub-sample doubles as the
-    exact pixel-centre ground truth, otherwise the pixel centres get a cast of their own."""
-    (pose_t, pose), (K_t, K_n), (lo_t, lo_n), (hi_t, hi_n) = pose, K, lo, hi
-    index, rects = screen_rectangles(lo_t, hi_t, pose_t, K_t, height, width)
-    boxes = (index.numpy(), rects.numpy())
-    dense = cast(pose, K_n, height, width, lo_n, hi_n, boxes, samples)
-    image = _image(dense, lo_n, colours, building, seed, samples)
+    """(centre hits or None, anti-aliased image (3, H, W)) of a view (numpy in and out): the
+    image is the mean of samples x samples sub-pixel casts; for odd `samples` the centre
+    sub-sample doubles as the exact pixel-centre ground truth, otherwise the pixel centres get a
+    cast of their own."""
+    boxes = screen_rectangles(lo, hi, pose, K, height, width)
+    dense = cast(pose, K, height, width, lo, hi, boxes, samples)
+    image = _image(dense, lo, colours, building, seed, samples)
     if not centre:
         return None, image
     if samples % 2 == 1:
         hits, k = _hits(dense), samples // 2
         return Hits(hits.depth[k::samples, k::samples], hits.ids[k::samples, k::samples],
                     tuple(p[k::samples, k::samples] for p in hits.points)), image
-    return _hits(cast(pose, K_n, height, width, lo_n, hi_n, boxes)), image
+    return _hits(cast(pose, K, height, width, lo, hi, boxes)), image
 
 
 def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, flow, occlusion=None):
@@ -603,7 +597,7 @@ def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
     moving_box = np.concatenate([[False, False], (velocities.abs().sum(-1) > 0).numpy()])   # by id + 1
     right_offset = torch.eye(4)
     right_offset[0, 3] = STEREO_BASELINE
-    K_both = (K, K.numpy())
+    K_n = K.numpy()
     v = velocities.numpy()
     N, H, W = num_frames, height, width
     images = np.empty((N, 3, H, W), _F)
@@ -614,14 +608,14 @@ def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
     hits = [None] * N
 
     def frame(i):
-        lo_i, hi_i = lo + velocities * i, hi + velocities * i
-        scene = ((lo_i, lo_i.numpy()), (hi_i, hi_i.numpy()), colours, building, seed, opts.supersampling)
-        hits[i], images[i] = _render_view((poses[i], poses[i].numpy()), K_both, H, W, *scene)
+        lo_i, hi_i = (lo + velocities * i).numpy(), (hi + velocities * i).numpy()
+        scene = (lo_i, hi_i, colours, building, seed, opts.supersampling)
+        hits[i], images[i] = _render_view(poses[i].numpy(), K_n, H, W, *scene)
         depth[i, 0] = hits[i].depth
         moving[i, 0] = moving_box.take(hits[i].ids + 1)
         if opts.stereo:
-            right = poses[i] @ right_offset
-            images_right[i] = _render_view((right, right.numpy()), K_both, H, W, *scene, centre=False)[1]
+            right = (poses[i] @ right_offset).numpy()
+            images_right[i] = _render_view(right, K_n, H, W, *scene, centre=False)[1]
 
     def flows(i):
         _flow_between(hits[i], poses[i + 1], K, v, 1.0, hits[i + 1], forward[i], occlusion[i])
