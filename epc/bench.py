@@ -22,6 +22,7 @@ its own. The step time reported is the median over repeats of the uncut step
     python -m epc.bench step --json results.json
 """
 import argparse
+import dataclasses
 import json
 import resource
 import statistics
@@ -114,12 +115,10 @@ def cut_step(nets, batch, stage, config, optimizer):
 
 
 def full_step(nets, batch, stage, config, optimizer):
+    """The step epc.train runs (train_step: losses, backward, gradient check, Adam)."""
     from . import train as tr
 
-    optimizer.zero_grad(set_to_none=True)
-    total, _ = tr.forward_losses(nets, batch, stage, config)
-    total.backward()
-    optimizer.step()
+    tr.train_step(nets, nets, tr.trained_networks(stage), optimizer, batch, stage, config, step=0)
 
 
 def _operator_of(event_name):
@@ -165,12 +164,9 @@ def bench_one(height, width, precision, stages, repeats, width_multiplier, threa
               "threads": torch.get_num_threads(), "width": width_multiplier, "stages": {}}
     for key in stages:
         stage = by_name[STAGES[key]]
-        trainable = ["depth", "motion"] if stage.train == "depth_motion" else ["flow"]
-        for name, net in nets.items():
-            net.train(name in trainable)
-            for p in net.parameters():
-                p.requires_grad_(name in trainable)
-        optimizer = torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=1e-12)
+        trainable = tr.stage_networks(nets, stage)
+        # A vanishing learning rate: every step does the optimizer's work without moving the weights far.
+        optimizer = tr.make_optimizer(nets, trainable, dataclasses.replace(stage, lr=1e-12))
         full_step(nets, batch, stage, config, optimizer)                 # warm-up (oneDNN primitives, pages)
         steps = [_timed(lambda: full_step(nets, batch, stage, config, optimizer))[1] for _ in range(repeats)]
         parts = [cut_step(nets, batch, stage, config, optimizer) for _ in range(repeats)]

@@ -168,10 +168,15 @@ def non_finite_gradients(nets, trainable):
             if p.grad is not None and not torch.isfinite(p.grad).all()]
 
 
+def trained_networks(stage):
+    """Names of the networks a stage trains."""
+    return ["depth", "motion"] if stage.train == "depth_motion" else ["flow"]
+
+
 def stage_networks(nets, stage):
     """Puts the networks a stage trains in train mode with gradients and freezes the others;
     returns the names of the trained ones."""
-    trainable = ["depth", "motion"] if stage.train == "depth_motion" else ["flow"]
+    trainable = trained_networks(stage)
     for name, net in nets.items():
         net.train(name in trainable)
         for p in net.parameters():
