@@ -13,15 +13,16 @@ directions depend on its column and its y direction on its row: each box's slab 
 splits into terms per (box, column) and per (box, row), tabulated for all boxes at
 once, and a box costs a handful of broadcast numpy calls on its rectangle. Shading
 reads a hit's texture column, window column, light and colour from its (box, column)
-entry and computes per sample only what varies with the height on the face. Images
-are the mean of 2 x 2 sub-pixel samples (``supersampling``); depth, flows, occlusion
-and the moving mask are computed exactly at the pixel centres. Work is done in bands
-that stay in the core's cache, torch's own threads pinned to one meanwhile (OpenMP
-threads spinning at barriers cost more than they bring on a shared machine), frames
-optionally on RENDER_THREADS threads. The output is deterministic for a seed (and
-independent of the thread count) and cached by every generation parameter plus
-CACHE_VERSION. At 128x416 with 2 x 2 supersampling it is about 6x the previous per-box torch
-renderer (README, Data, has the measurements).
+entry and computes per sample only what varies with the height on the face (the side
+patterns are a lookup by texel row). Images are the mean of 2 x 2 sub-pixel samples
+(``supersampling``); depth, flows, occlusion and the moving mask are computed exactly at
+the pixel centres. A 128x416 view is shaded in one piece (few numpy calls, so the
+RENDER_THREADS frame threads, default 2, seldom wait for the GIL), torch's own threads
+pinned to one meanwhile (OpenMP threads spinning at barriers cost more than they bring on
+a shared machine). The output is deterministic for a seed (and independent of the thread
+count) and cached by every generation parameter plus CACHE_VERSION. At 128x416 with 2 x 2
+supersampling it renders 53-60 frames/s on the quiet 2-core machine (README, Data, has the
+measurements).
 
 World frame: x right, y down, z forward at the start; the ground is y = +1.65 m
 (KITTI's camera height). Camera-to-world poses; intrinsics KITTI-like scaled to
@@ -157,13 +158,15 @@ _MAX_TEXTURES = 16
 
 def _texture(seed):
     """A tiling 512 x 512 fractal noise texture (three octaves), flattened, made once per seed:
-    the renderer looks it up instead of evaluating noise at every sample."""
+    the renderer looks it up instead of evaluating noise at every sample. Returns (the noise,
+    the box surfaces' shade 0.55 + 0.45 noise), numpy float32."""
     if seed not in _TEXTURES:
         g = torch.arange(TEXTURE_SIZE, dtype=torch.float32) * (_LATTICE / TEXTURE_SIZE)
         tex = sum(_noise_octave(g * s, seed + k) / (k + 1) for k, s in enumerate((1, 4, 16))) / 1.8333
         if len(_TEXTURES) >= _MAX_TEXTURES:
             _TEXTURES.pop(next(iter(_TEXTURES)))
-        _TEXTURES[seed] = tex.flatten().contiguous()
+        tex = tex.flatten().numpy()
+        _TEXTURES[seed] = tex, _F(0.55) + _F(0.45) * tex
     return _TEXTURES[seed]
 
 
@@ -194,6 +197,7 @@ class View:
     depth: np.ndarray     # (H, W) float32 camera z of the nearest hit (SKY_DEPTH on the sky)
     entry: np.ndarray     # (H, W) int32, see above
     id_row: np.ndarray    # (H,) int32 GROUND_ID or SKY_ID: what a row sees where no box is
+    depth_row: np.ndarray # (H,) float32 the depth of that ground (or sky) per row
     ground_from: int      # the first row that can see the ground
     box: np.ndarray       # per column-table entry (entry 0 a dummy): the box index,
     col: np.ndarray       # its column,
@@ -216,9 +220,14 @@ def _reciprocal(d):
     return _F(1) / np.where(np.abs(d) < _F(1e-9), _F(1e-9), d)
 
 
-def _remainder(a, b):
-    """torch.remainder (numpy's is several times slower), on numpy arrays."""
-    return torch.remainder(torch.from_numpy(a), b if np.isscalar(b) else torch.from_numpy(b)).numpy()
+def _remainder(a, period, inverse=None):
+    """a modulo period, in [0, period] up to rounding (numpy's np.remainder is several times
+    slower): a - floor(a / period) * period with the division a multiplication by inverse."""
+    inverse = _F(1 / period) if inverse is None else inverse
+    q = a * inverse
+    np.floor(q, out=q)
+    q *= period
+    return a - q
 
 
 def cast(pose, K, height, width, lo, hi, boxes, scale=1):
@@ -245,7 +254,8 @@ def cast(pose, K, height, width, lo, hi, boxes, scale=1):
     # Ground (rows below the horizon) or sky, per row.
     t_ground = (_F(CAMERA_HEIGHT) - c[1]) / np.maximum(dy, _F(1e-6))
     ground = (dy > _F(1e-6)) & (t_ground < _F(SKY_DEPTH))
-    depth = np.repeat(np.where(ground, t_ground, _F(SKY_DEPTH))[:, None], Ws, 1)
+    depth_row = np.where(ground, t_ground, _F(SKY_DEPTH))
+    depth = np.repeat(depth_row[:, None], Ws, 1)
     entry = np.zeros((Hs, Ws), np.int32)
     index, rects = boxes
     V = len(index)
@@ -298,7 +308,7 @@ def cast(pose, K, height, width, lo, hi, boxes, scale=1):
         np.copyto(entry[rr0:rr1, cc0:cc1], codes, where=hit)
     z1 = np.zeros(1, np.int64)
     return View((Hs, Ws), c, dx, dy, dz, depth, entry, np.where(ground, GROUND_ID, SKY_ID).astype(np.int32),
-                Hs - int(ground.sum()), np.concatenate([z1, index[col_box]]), np.concatenate([z1, col]),
+                depth_row, Hs - int(ground.sum()), np.concatenate([z1, index[col_box]]), np.concatenate([z1, col]),
                 np.concatenate([np.full(1, np.inf, _F), near_xz]), np.concatenate([z1.astype(np.int32), axis_xz]))
 
 
@@ -346,7 +356,18 @@ SUN = torch.tensor([0.35, -0.85, 0.4]) / math.sqrt(0.35 ** 2 + 0.85 ** 2 + 0.4 *
 _LAMBERT = (0.45 + 0.55 * SUN.abs()).numpy()   # diffuse light of x, y, z facing faces (0.45 + 0.55 |n . sun|)
 _GROUND_LIGHT = 0.55 + 0.45 * float(-SUN[1])
 _MASK = TEXTURE_SIZE - 1
-_BAND = 1 << 15      # samples shaded at a time: the working set stays in the core's cache
+# Side faces' patterns by texel row (16 per metre of height), repeating every _SIDE_PERIOD rows:
+# cars and poles a dark band every 0.5 m, building columns plain or windows in the upper half
+# of every 2 m storey. One lookup per sample instead of a remainder and two selects.
+_SIDE_PERIOD = 32
+_BANDS, _PLAIN, _WINDOWS = 0, _SIDE_PERIOD, 2 * _SIDE_PERIOD
+_SIDE_DIM = np.ones(3 * _SIDE_PERIOD, _F)
+_SIDE_DIM[_BANDS:_BANDS + _SIDE_PERIOD:8] = 0.5
+_SIDE_DIM[_WINDOWS + 17:_WINDOWS + _SIDE_PERIOD] = 0.35
+# Samples shaded at a time: a whole 128x416 view at 2 x 2, so that few numpy calls per view leave
+# two render threads seldom waiting for the GIL (1 << 15 ran 2 threads at 55 frames/s, this
+# 63-65); larger views still go in bands, bounding the temporaries.
+_BAND = 1 << 18
 
 
 def _texel_index(u, v):
@@ -368,12 +389,13 @@ def _image(view, lo, colours, building, seed, s):
     Box hits are shaded from the column tables: a side hit's surface coordinate u (so its
     texel column and window column), its light and its box's colour, origin and pattern are
     properties of its (box, column) entry, fetched for a band's samples by one index_select of
-    a 9-row table; per sample only the height coordinate v and what follows from it are
+    a 6-row table; per sample only the height coordinate v and what follows from it are
     computed. The few top-face hits are shaded on their own, the ground only where it is seen.
-    Rows are shaded in bands of about _BAND samples. Every operation is the old per-sample
-    shader's, in the same order, so the result is bit-identical to shading every sample."""
+    Side faces' dark bands and windows are a lookup by texel row (_SIDE_DIM); the colour
+    table holds colour x light. Views of over _BAND samples are shaded in bands of rows.
+    """
     Hs, Ws = view.shape
-    tex = _texture(seed).numpy()
+    tex, box_tex = _texture(seed)
     c, dx, dy, dz = view.centre, view.dx, view.dy, view.dz
     # Per column-table entry (entry 0 a dummy): the side hit at depth near_xz.
     box, col, axis = view.box, view.col, view.axis_xz
@@ -383,14 +405,12 @@ def _image(view, lo, colours, building, seed, s):
     u_e = np.where(axis == 0, z_e - lo_e[:, 2], x_e - lo_e[:, 0])
     is_building = building[box]
     # Per-entry properties as the rows of one table: a single index_select per band fetches all.
-    table = np.empty((9, len(box)), _F)
+    table = np.empty((6, len(box)), _F)
     table[0] = lo_e[:, 1]                                                   # v's origin
     table[1].view(np.int32)[:] = np.floor((u_e * _F(2.0) + _F(101)) * _F(8)).astype(np.int32) & _MASK
-    table[2] = np.where(is_building, _F(3.0), _F(0.5))                      # pattern period
-    table[3] = np.where(is_building & (_remainder(u_e, 2.5) > _F(1.4)), _F(1.6), _F(np.inf))  # windows above
-    table[4] = np.where(is_building, _F(-np.inf), _F(0.08))                 # stripes below
-    table[5] = _LAMBERT[axis]
-    table[6:] = colours[box].T
+    window = is_building & (_remainder(u_e, 2.5) > _F(1.4))
+    table[2].view(np.int32)[:] = np.where(window, _WINDOWS, np.where(is_building, _PLAIN, _BANDS))
+    table[3:] = colours[box].T * _LAMBERT[axis]
     table = torch.from_numpy(table)
     sky_rows = torch.linspace(0, 1, Hs).numpy()      # torch's float32 linspace
     sky = np.stack([_F(0.55) + _F(0.2) * sky_rows, _F(0.7) + _F(0.15) * sky_rows, _F(0.95) - _F(0.05) * sky_rows])
@@ -404,14 +424,17 @@ def _image(view, lo, colours, building, seed, s):
         u = (c[0] + dx[ct] * dt) - lt[:, 0]
         vt = (c[2] + dz[ct] * dt) - lt[:, 2]
         bt = is_building[et]
-        top_texel = _F(0.55) + _F(0.45) * tex.take(_texel_index(u * _F(2.0) + _F(101), vt * _F(2.0)))
+        top_texel = box_tex.take(_texel_index(u * _F(2.0) + _F(101), vt * _F(2.0)))
+        top_rgb = colours[box[et]].T * _LAMBERT[1]
         top_dim = np.ones(len(top), _F)
         np.copyto(top_dim, _F(0.5), where=~bt & (_remainder(vt, 0.5) < _F(0.08)))
         np.copyto(top_dim, _F(0.35), where=bt & (_remainder(u, 2.5) > _F(1.4)) & (_remainder(vt, 3.0) > _F(1.6)))
     # The ground, where seen (rows from ground_from on, no box): shaded for the whole view at once.
     g = view.ground_from
-    seen = np.flatnonzero(view.entry[g:] == 0) + g * Ws
-    t_g, cols = flat_depth[seen], seen % Ws
+    rows, cols = np.nonzero(view.entry[g:] == 0)
+    rows += g
+    t_g = view.depth_row.take(rows)
+    seen = rows * Ws + cols
     x, z = c[0] + dx[cols] * t_g, c[2] + dz[cols] * t_g
     ax = np.abs(x)
     road = ax < _F(ROAD_HALF_WIDTH)
@@ -433,38 +456,33 @@ def _image(view, lo, colours, building, seed, s):
         r1 = min(Hs, r0 + band)
         depth, entry = view.depth[r0:r1], view.entry[r0:r1]
         e = (entry & (TOP_FACE - 1)).reshape(-1)
-        lo_y, iu, period, window_from, stripe_below, light, *rgb = table.index_select(1, torch.from_numpy(e)).numpy()
+        lo_y, iu, pattern, *rgb = table.index_select(1, torch.from_numpy(e)).numpy()
         v = (c[1] + dy[r0:r1, None] * depth).reshape(-1)
         v -= lo_y
-        t = np.floor(v * _F(16)).astype(np.int64)     # (v * 2) * 8, exactly
+        t = np.floor(v * _F(16)).astype(np.int64)     # (v * 2) * 8, exactly: the texel row, unwrapped
+        dim = _SIDE_DIM.take((t & (_SIDE_PERIOD - 1)) + pattern.view(np.int32))
         t &= _MASK
         t <<= 9
         t += iu.view(np.int32)
-        texel = tex.take(t)
-        texel *= _F(0.45)
-        texel += _F(0.55)
-        stripe = _remainder(v, period)
-        dim = np.ones(len(v), _F)
-        np.copyto(dim, _F(0.5), where=stripe < stripe_below)
-        np.copyto(dim, _F(0.35), where=stripe > window_from)
+        texel = box_tex.take(t)
         t0, t1 = np.searchsorted(top, (r0 * Ws, r1 * Ws))
         if t1 > t0:
             at = top[t0:t1] - r0 * Ws
-            texel[at], dim[at], light[at] = top_texel[t0:t1], top_dim[t0:t1], _LAMBERT[1]
+            texel[at], dim[at] = top_texel[t0:t1], top_dim[t0:t1]
+            for k in range(3):
+                rgb[k][at] = top_rgb[k, t0:t1]
+        texel *= dim
         out = np.empty((3, r1 - r0, Ws), _F)
         g0 = min(max(view.ground_from, r0), r1)      # rows [r0, g0) see the sky, the rest the ground
-        sky_seen = entry[:g0 - r0] <= 0
-        for k in range(3):
-            lit = out[k].reshape(-1)              # ((colour * texel) * dim) * light
-            np.multiply(rgb[k], texel, out=lit)
-            lit *= dim
-            lit *= light
-            np.copyto(out[k, :g0 - r0], sky[k, r0:g0, None], where=sky_seen)
+        sky_seen = entry[:g0 - r0] == 0
         s0, s1 = np.searchsorted(seen, (r0 * Ws, r1 * Ws))
         for k in range(3):
+            np.multiply(rgb[k], texel, out=out[k].reshape(-1))     # (colour * light) * (texel * dim)
+            np.copyto(out[k, :g0 - r0], sky[k, r0:g0, None], where=sky_seen)
             out[k].reshape(-1)[seen[s0:s1] - r0 * Ws] = tone[s0:s1]
         # Pixel means: the window's samples summed in row-major order, over s * s (as avg_pool2d).
-        # (Every sample lies in [0, 1] by construction, so clipping after pooling changes nothing.)
+        # Every sample lies in [0, 1] by construction (colours, lights, shades and tones <= 1),
+        # so the means need no clipping.
         total = out[:, 0::s, 0::s] + out[:, 0::s, 1::s] if s > 1 else out.copy()
         for i in range(s):
             for j in range(s):
@@ -472,18 +490,17 @@ def _image(view, lo, colours, building, seed, s):
                     total += out[:, i::s, j::s]
         if s > 1:
             total /= _F(s * s)
-        np.clip(total, 0, 1, out=total)
         image[:, r0 // s:r1 // s] = total
     return image
 
 
 # ----------------------------------------------------------------------------- sequences
 
-CACHE_VERSION = 2   # part of the cache key: bump whenever the rendered output changes
+CACHE_VERSION = 3   # part of the cache key: bump whenever the rendered output changes
 # Frames rendered at once, on threads (numpy releases the GIL; the output does not depend on it).
-# 1: on this project's shared 2-core machine a second thread measured no faster (the other core
-# is rarely free); 2 pays on an idle multi-core machine.
-RENDER_THREADS = 1
+# Measured at 128x416, 2 x 2 supersampling, on the quiet 2-core machine: 2 threads 64 frames/s
+# against 48 for 1 (the shading is bound by memory traffic, so not 2x).
+RENDER_THREADS = min(2, os.cpu_count() or 1)
 
 
 @contextlib.contextmanager
@@ -520,25 +537,23 @@ def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, flow, occlusion=N
     velocity * step) into flow and, if given, the occlusion (1, H, W) into occlusion: 1 where a
     pixel of a is hidden in b or leaves the image. numpy; pose_b and K torch."""
     H, W = hits_a.depth.shape
+    world_to_cam = np.linalg.inv(pose_b.numpy().astype(np.float64)).astype(_F)
+    R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
     moved = []
     for k in range(3):     # world points moved with their objects
         p = hits_a.points[k]
         if velocities[:, k].any():
             p = p + np.concatenate([np.zeros(2, _F), velocities[:, k] * _F(step)]).take(hits_a.ids + 1)
-        moved.append(torch.from_numpy(np.ascontiguousarray(p)))
-    mx, my, mz = moved
-    world_to_cam = torch.linalg.inv(pose_b)
-    R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
-    # Multiply-adds in the order (and with the fused rounding) of the matmul moved @ R.T; a zero
-    # (or, on the diagonal, unit) factor of an upright camera drops out exactly.
+        moved.append(p)
     cam = []
-    for k in range(3):
-        terms = [(m, R[k, j]) for j, m in enumerate((mx, my, mz)) if j == k or R[k, j] != 0]
-        (m0, r0), rest = terms[0], terms[1:]
-        acc = m0 * r0 if r0 != 1 or rest else m0
-        for m, r in rest:
-            acc = torch.addcmul(acc, m, r)
-        cam.append((acc + t[k]).numpy())
+    for k in range(3):     # moved @ R.T + t, skipping the zero factors of an upright camera
+        acc = np.full((H, W), t[k], _F)
+        for j in range(3):
+            if R[k, j] == 1:
+                acc += moved[j]
+            elif R[k, j] != 0:
+                acc += R[k, j] * moved[j]
+        cam.append(acc)
     cx, cy, cz = cam
     Kn = K.numpy()
     z = np.maximum(cz, _F(1e-3))
@@ -706,5 +721,5 @@ if __name__ == "__main__":
     for ss in (2, 1):
         for stereo in (False, True):
             wall, cpu = benchmark(supersampling=ss, stereo=stereo)
-            print(f"render_sequence 128x416, supersampling {ss}x{ss}, stereo {stereo}: {wall:.1f} frames/s "
-                  f"({cpu:.1f} per CPU second)")
+            print(f"render_sequence 128x416, supersampling {ss}x{ss}, stereo {stereo}, {RENDER_THREADS} threads: "
+                  f"{wall:.1f} frames/s ({cpu:.1f} per CPU second)")
