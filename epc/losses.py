@@ -36,13 +36,22 @@ FLOW_SMOOTHNESS_SCALE = 20.0
 EPS = 1e-7
 
 
+def box_mean3(x):
+    """The 3x3 mean of every interior pixel of x (B, C, H, W) -> (B, C, H - 2, W - 2): what
+    F.avg_pool2d(x, 3, 1) computes, as a depthwise convolution with a constant kernel (oneDNN;
+    3.6x faster forward and backward than avg_pool2d on this CPU at 128x416, where avg_pool2d
+    was a third of a stage-3 loss step)."""
+    C = x.shape[1]
+    return F.conv2d(x, x.new_full((C, 1, 3, 3), 1 / 9), groups=C)
+
+
 def ssim(x, y):
     """SSIM map over 3x3 windows (average pooling, reflection padding), clamped to [0, 1]."""
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    mu_x, mu_y, xx, yy, xy = box_mean3(torch.cat([x, y, x * x, y * y, x * y], 1)).chunk(5, 1)
+    sigma_x = xx - mu_x ** 2
+    sigma_y = yy - mu_y ** 2
+    sigma_xy = xy - mu_x * mu_y
     numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
     denominator = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
     return (numerator / denominator).clamp(0, 1)
@@ -149,6 +158,13 @@ def _pyramid(image, num_scales):
     return [image if s == 0 else F.interpolate(image, size=(H >> s, W >> s), mode="area") for s in range(num_scales)]
 
 
+def needs_source_depth(weights, with_flow):
+    """Whether a term uses the source frames' depth: only the HMP does (M_d, hence S, and L_dc),
+    which runs where flow exists and view synthesis, L_dc or L_mc train the depth. Without flow
+    (stage 1) and for L_fc alone (stage 3b: the rigid flow, from the target's depth) it is not."""
+    return with_flow and any(getattr(weights, n) != 0 for n in ("dvs", "dc", "mc"))
+
+
 def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_st, poses_ts, K, weights,
                    alpha_s=0.0, stereo=None):
     """All loss terms of one batch of snippets, and the weighted total (method.md's full loss).
@@ -157,8 +173,8 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         target: (B, 3, H, W) I_t. sources: list of (B, 3, H, W) I_s.
         disp_target: 4 disparities of I_t (finest first, (B, 1 or 2, H/2^l, W/2^l); depth = 1/disp;
             with 2 channels the second is the stereo partner's).
-        disp_sources: per source, its 4 disparities. (disp_target and disp_sources may be None
-            when no term needs depth.)
+        disp_sources: per source, its 4 disparities. (disp_target may be None when no term
+            needs depth, disp_sources when :func:`needs_source_depth` says so.)
         flows_ts, flows_st: per source, 4 flows F_{t->s} and F_{s->t} in pixels of each scale; None
             before a flow network exists (stage 1): then V = 1 and S = 0, and the terms that need
             flow (fvs, fs, dc, mc, fc) must have weight 0.
@@ -184,6 +200,9 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
     need_depth = need["dvs"] or need["ds"] or need["dc"] or need["mc"] or need["fc"]
     if disp_target is None and (need_depth or stereo is not None):
         raise ValueError("snippet_losses: the weighted depth terms need disp_target, got None")
+    full_hmp = needs_source_depth(weights, flows_ts is not None)
+    if disp_sources is None and full_hmp:
+        raise ValueError("snippet_losses: with flows, the dvs, dc and mc terms need disp_sources, got None")
     targets = _pyramid(target, num_scales)
     source_pyramids = [_pyramid(s, num_scales) for s in sources]
     right_pyramid = _pyramid(stereo[0], num_scales) if stereo is not None else None
@@ -198,6 +217,7 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         for s, I_s_pyr in enumerate(source_pyramids):
             I_s = I_s_pyr[l]
             F_ts, F_st = (flows_ts[s][l], flows_st[s][l]) if flows_ts is not None else (None, None)
+            V_t = None     # the target's visibility in this source, once computed
             if F_ts is not None and (need["fvs"] or need["fs"]):
                 # Both flow directions are trained: each warps the other frame onto its own.
                 with scope("loss.fvs"):
@@ -219,6 +239,15 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
                     if need["dvs"]:
                         synthesized, inside = epc_ops.warp(I_s, rigid)
                         terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, synthesized, inside)
+                continue
+            if not full_hmp:
+                # L_fc alone (stage 3b) needs only the rigid flow, held fixed, and V: no HMP.
+                if need["fc"]:
+                    with scope("loss.consistency"):
+                        with torch.no_grad():
+                            rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
+                        V_t = epc_ops.visibility(F_st) if V_t is None else V_t
+                        terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, rigid), 1 - V_t)
                 continue
             depth_s = 1 / disp_sources[s][l][:, :1]
             # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.

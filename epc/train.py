@@ -27,7 +27,7 @@ import torch.distributed as dist
 from . import config as cfg
 from .data.synthetic import SyntheticSnippets
 from .geometry import pose_vec_to_mat
-from .losses import LossWeights, snippet_losses
+from .losses import LossWeights, needs_source_depth, snippet_losses
 from .models import DepthNet, MotionNet, OptFlowNet
 from .inference import Networks
 from .synthetic_eval import baselines, evaluate_networks
@@ -101,13 +101,18 @@ def _autocast(config):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16")
 
 
-def run_depth(nets, batch, stage, config):
+def run_depth(nets, batch, stage, config, sources=True):
     """Disparities of (target, [source 0, source 1]): each frame's depth once per step, one
-    DepthNet call on the 3B frames."""
-    target, sources = batch["target"], batch["sources"]
+    DepthNet call on the 3B frames; with sources=False (no loss term uses the sources' depth)
+    on the B targets only, and (target, None). (With batch norm on, its statistics then come
+    from the targets alone.)"""
+    target = batch["target"]
     B = target.shape[0]
+    frames = torch.cat([target, batch["sources"][:, 0], batch["sources"][:, 1]]) if sources else target
     with torch.set_grad_enabled(stage.train == "depth_motion"), _autocast(config):
-        disps = [d.float() for d in nets["depth"](_layout(torch.cat([target, sources[:, 0], sources[:, 1]]), config))]
+        disps = [d.float() for d in nets["depth"](_layout(frames, config))]
+    if not sources:
+        return disps, None
     return [d[:B] for d in disps], [[d[B:2 * B] for d in disps], [d[2 * B:] for d in disps]]
 
 
@@ -152,7 +157,7 @@ def forward_losses(nets, batch, stage, config):
     need_depth, need_flow = needed_networks(weights)
     disp_t = disp_s = poses = flows_ts = flows_st = None
     if need_depth:
-        disp_t, disp_s = run_depth(nets, batch, stage, config)
+        disp_t, disp_s = run_depth(nets, batch, stage, config, sources=needs_source_depth(weights, need_flow))
         poses = run_motion(nets, batch, stage, config)
     if need_flow:
         flows_ts, flows_st = run_flow(nets, batch, stage, config)
@@ -185,7 +190,10 @@ def stage_networks(nets, stage):
 
 
 def make_optimizer(nets, trainable, stage):
-    return torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=stage.lr, betas=(0.9, 0.999))
+    # fused: one kernel over all parameters, 3.5x faster than the per-tensor loop on this CPU
+    # (29 against 103 ms a step for DepthNet + MotionNet at width 1).
+    return torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=stage.lr, betas=(0.9, 0.999),
+                            fused=True)
 
 
 def train_step(nets, wrapped, trainable, optimizer, batch, stage, config, step):

@@ -47,3 +47,14 @@ def test_alpha_zero_gives_no_moving_mask():
     scene = plane_scene(object_motion=2.0)
     parsed = parse_motion(scene.depth, scene.depth, scene.flow_ts, scene.flow_st, scene.K, scene.T, alpha_s=0.0)
     assert torch.all(parsed.moving_mask == 0)
+
+
+def test_channel_norm_matches_vector_norm_and_has_a_zero_gradient_at_zero():
+    from epc.hmp import channel_norm
+    v = torch.randn(2, 3, 4, 5, dtype=torch.float64)
+    v[0, :, 1, 2] = 0
+    v.requires_grad_()
+    torch.testing.assert_close(channel_norm(v), torch.linalg.vector_norm(v, dim=1, keepdim=True))
+    grad, = torch.autograd.grad(channel_norm(v).sum(), v)
+    assert torch.isfinite(grad).all() and (grad[0, :, 1, 2] == 0).all()
+    torch.testing.assert_close(grad[1], (v / torch.linalg.vector_norm(v, dim=1, keepdim=True))[1].detach())

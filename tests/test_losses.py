@@ -25,6 +25,15 @@ def test_ssim_and_structural_cost():
     assert losses.structural_cost(x, y).min() > 0
 
 
+def test_box_mean_is_avg_pool_3x3_in_value_and_gradient():
+    x = torch.rand(2, 5, 9, 13, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(2, 5, 7, 11, dtype=torch.float64)
+    ours, = torch.autograd.grad(losses.box_mean3(x), x, g)
+    ref, = torch.autograd.grad(torch.nn.functional.avg_pool2d(x, 3, 1), x, g)
+    torch.testing.assert_close(losses.box_mean3(x), torch.nn.functional.avg_pool2d(x, 3, 1))
+    torch.testing.assert_close(ours, ref)
+
+
 def test_view_synthesis_is_zero_for_perfect_synthesis_and_respects_the_mask():
     image = torch.rand(1, 3, 8, 9, dtype=torch.float64)
     mask = torch.zeros(1, 1, 8, 9, dtype=torch.float64)
@@ -149,6 +158,22 @@ def test_total_is_the_weighted_multiscale_sum(tiny_nets):
     expected = sum(getattr(weights, name) * value for name, value in terms.as_dict().items())
     torch.testing.assert_close(total, expected)
     assert terms.cvs == 0 and terms.cs == 0   # no stereo partner given
+
+
+def test_flow_consistency_alone_skips_the_hmp_and_gives_the_same_value_and_gradient(tiny_nets):
+    # Stage 3b's weights: L_fc needs the rigid flow and V only (no source depth, no HMP).
+    weights = LossWeights.from_vector([0, 1, 0, 1, 0, 0, 0.005])
+    assert not losses.needs_source_depth(weights, with_flow=True)
+    assert losses.needs_source_depth(LossWeights.from_vector([1, 0, 1, 0, 0.05, 0.25, 0]), with_flow=True)
+    assert not losses.needs_source_depth(LossWeights.from_vector([1, 0, 1, 0, 0, 0, 0]), with_flow=False)
+    _, short = _run(tiny_nets, weights)
+    short_grad = [p.grad.clone() for p in tiny_nets[2].parameters() if p.grad is not None]
+    _, full = _run(tiny_nets, LossWeights.from_vector([1e-30, 1, 0, 1, 0, 0, 0.005]))   # takes the HMP path
+    full_grad = [p.grad.clone() for p in tiny_nets[2].parameters() if p.grad is not None]
+    torch.testing.assert_close(short.fc, full.fc)
+    assert short.fc > 0
+    for a, b in zip(short_grad, full_grad):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7)
 
 
 def test_stereo_terms_vanish_for_a_perfect_stereo_pair():
