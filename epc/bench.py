@@ -13,9 +13,11 @@ Times one full training step of each stage kind of Algorithm 1 (1: depth+motion,
   backward kernels, wherever they run: in the losses and inside PWC-Net);
 - the optimizer step; and the peak resident memory of the process.
 
-Each (size, precision) runs in its own subprocess so that the peak memory is
-its own. The step time reported is the median over repeats of the uncut step
-(what ``epc.train`` runs); the parts are medians of the cut step.
+Each size runs in its own subprocess so that the peak memory is its own (both
+precisions together); within it the precisions' steps are interleaved on the same
+networks, so that the bf16 / fp32 speed-up is measured side by side. The step time
+reported is the median over repeats of the uncut step (what ``epc.train`` runs);
+the parts are medians of the cut step.
 
     python -m epc.bench step                         # 128x416 and 256x832, batch 4, fp32 and bf16
     python -m epc.bench step --sizes 128x416 --precisions fp32 bf16 --repeats 5
@@ -150,40 +152,56 @@ def profile_scopes(nets, batch, stage, config, optimizer):
     return out
 
 
-def bench_one(height, width, precision, stages, repeats, width_multiplier, threads):
-    """All stages at one size and precision, in this process. Returns a JSON-able dict."""
+def bench_one(height, width, precisions, stages, repeats, width_multiplier, threads):
+    """All stages at one size, in this process, for each precision. The precisions' steps are
+    interleaved (fp32, bf16, fp32, bf16, ...) on the same networks, so that a drift in the
+    machine's speed (this one's host steals up to 30% of its CPU at times) meets both alike and
+    the speed-up is a side-by-side measurement. Returns a JSON-able dict per precision."""
     from . import train as tr
 
     if threads:
         torch.set_num_threads(threads)
     torch.manual_seed(0)
-    config = make_config(height, width, precision, width_multiplier)
-    nets = tr.build_networks(config)
-    batch = make_batch(config)
-    by_name = {s.name: s for s in config.stages}
-    result = {"size": f"{height}x{width}", "precision": precision, "batch": config.data.batch_size,
-              "threads": torch.get_num_threads(), "width": width_multiplier, "stages": {}}
+    configs = {p: make_config(height, width, p, width_multiplier) for p in precisions}
+    nets = tr.build_networks(configs[precisions[0]])
+    batch = make_batch(configs[precisions[0]])
+    by_name = {s.name: s for s in configs[precisions[0]].stages}
+    results = {p: {"size": f"{height}x{width}", "precision": p, "batch": configs[p].data.batch_size,
+                   "threads": torch.get_num_threads(), "width": width_multiplier, "stages": {}} for p in precisions}
     for key in stages:
         stage = by_name[STAGES[key]]
         trainable = tr.stage_networks(nets, stage)
         # A vanishing learning rate: every step does the optimizer's work without moving the weights far.
         optimizer = tr.make_optimizer(nets, trainable, dataclasses.replace(stage, lr=1e-12))
-        full_step(nets, batch, stage, config, optimizer)                 # warm-up (oneDNN primitives, pages)
-        steps = [_timed(lambda: full_step(nets, batch, stage, config, optimizer))[1] for _ in range(repeats)]
-        parts = [cut_step(nets, batch, stage, config, optimizer) for _ in range(repeats)]
-        scopes = [profile_scopes(nets, batch, stage, config, optimizer) for _ in range(max(1, repeats // 2))]
-        median = {k: statistics.median(p.get(k, 0.0) for p in parts) for k in parts[0]}
-        median.update({k: statistics.median(s.get(k, 0.0) for s in scopes) for k in sorted(set().union(*scopes))})
-        ops = sum(v for k, v in median.items() if k.startswith("op."))
-        step = statistics.median(steps)
-        result["stages"][key] = {"step": step, "parts": median, "operators": ops, "operators_share": ops / step}
-    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return result
+        steps, parts, scopes = ({p: [] for p in precisions} for _ in range(3))
+        for p in precisions:
+            full_step(nets, batch, stage, configs[p], optimizer)       # warm-up (oneDNN primitives, pages)
+        for _ in range(repeats):
+            for p in precisions:
+                steps[p].append(_timed(lambda: full_step(nets, batch, stage, configs[p], optimizer))[1])
+        for _ in range(repeats):
+            for p in precisions:
+                parts[p].append(cut_step(nets, batch, stage, configs[p], optimizer))
+        for _ in range(max(1, repeats // 2)):
+            for p in precisions:
+                scopes[p].append(profile_scopes(nets, batch, stage, configs[p], optimizer))
+        for p in precisions:
+            median = {k: statistics.median(q.get(k, 0.0) for q in parts[p]) for k in parts[p][0]}
+            median.update({k: statistics.median(q.get(k, 0.0) for q in scopes[p])
+                           for k in sorted(set().union(*scopes[p]))})
+            ops = sum(v for k, v in median.items() if k.startswith("op."))
+            step = statistics.median(steps[p])
+            results[p]["stages"][key] = {"step": step, "steps": steps[p], "parts": median, "operators": ops,
+                                         "operators_share": ops / step}
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    for r in results.values():
+        r["peak_rss_mb"] = peak    # of the process: all precisions at this size
+    return [results[p] for p in precisions]
 
 
 def print_result(r):
     print(f"\n{r['size']}  {r['precision']}  batch {r['batch']}  width x{r['width']}  {r['threads']} threads  "
-          f"peak RSS {r['peak_rss_mb']:.0f} MB")
+          f"peak RSS {r['peak_rss_mb']:.0f} MB (the size's process)")
     for key, s in r["stages"].items():
         print(f"  stage {key:<3} step {s['step'] * 1e3:9.1f} ms   operators {s['operators'] * 1e3:7.1f} ms "
               f"({100 * s['operators_share']:.1f}% of the step)")
@@ -216,19 +234,19 @@ def main(argv=None):
         parser.error("--repeats must be >= 1")
     results = []
     for h, w in sizes:
-        for precision in args.precisions:
-            if args.in_process:
-                r = bench_one(h, w, precision, args.stages, args.repeats, args.width, args.threads)
-            else:   # a subprocess per configuration: its peak memory is its own
-                cmd = [sys.executable, "-m", "epc.bench", "step", "--in-process", "--sizes", f"{h}x{w}",
-                       "--precisions", precision, "--stages", *args.stages, "--repeats", str(args.repeats),
-                       "--width", str(args.width), "--json", "/dev/stdout"]
-                if args.threads:
-                    cmd += ["--threads", str(args.threads)]
-                out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-                r = json.loads(out.strip().splitlines()[-1])[0]
-            results.append(r)
-            if not (args.in_process and args.json == "/dev/stdout"):
+        if args.in_process:
+            rs = bench_one(h, w, args.precisions, args.stages, args.repeats, args.width, args.threads)
+        else:   # a subprocess per size: its peak memory is that size's own
+            cmd = [sys.executable, "-m", "epc.bench", "step", "--in-process", "--sizes", f"{h}x{w}",
+                   "--precisions", *args.precisions, "--stages", *args.stages, "--repeats", str(args.repeats),
+                   "--width", str(args.width), "--json", "/dev/stdout"]
+            if args.threads:
+                cmd += ["--threads", str(args.threads)]
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+            rs = json.loads(out.strip().splitlines()[-1])
+        results += rs
+        if not (args.in_process and args.json == "/dev/stdout"):
+            for r in rs:
                 print_result(r)
     if len(args.precisions) > 1 and "fp32" in args.precisions and not args.in_process:
         print("\nspeed-up of bf16 over fp32 (step time)")

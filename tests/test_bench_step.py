@@ -8,8 +8,10 @@ from epc import bench
 
 
 def test_step_benchmark_splits_every_stage_by_part():
-    r = bench.bench_one(64, 128, "fp32", list(bench.STAGES), repeats=1, width_multiplier=0.125, threads=None)
+    r, r_bf16 = bench.bench_one(64, 128, ["fp32", "bf16"], list(bench.STAGES), repeats=1, width_multiplier=0.125,
+                                threads=None)
     assert r["size"] == "64x128" and r["batch"] == 4 and r["peak_rss_mb"] > 0
+    assert (r["precision"], r_bf16["precision"]) == ("fp32", "bf16") and set(r_bf16["stages"]) == set(bench.STAGES)
     for key, stage in r["stages"].items():
         parts = stage["parts"]
         assert stage["step"] > 0 and parts["optimizer"] > 0 and parts["losses.forward"] > 0
