@@ -100,8 +100,7 @@ def cut_step(nets, batch, stage, config, optimizer):
     optimizer.zero_grad(set_to_none=True)
     disp_t = disp_s = poses = flows_ts = flows_st = None
     if need_depth:
-        sources = tr.needs_source_depth(weights, need_flow)
-        (disp_t, disp_s), t["depth_net.forward"] = _timed(lambda: tr.run_depth(nets, batch, stage, config, sources))
+        (disp_t, disp_s), t["depth_net.forward"] = _timed(lambda: tr.run_depth(nets, batch, stage, config, weights))
         poses, t["motion_net.forward"] = _timed(lambda: tr.run_motion(nets, batch, stage, config))
     if need_flow:
         (flows_ts, flows_st), t["flow_net.forward"] = _timed(lambda: tr.run_flow(nets, batch, stage, config))

@@ -158,11 +158,22 @@ def _pyramid(image, num_scales):
     return [image if s == 0 else F.interpolate(image, size=(H >> s, W >> s), mode="area") for s in range(num_scales)]
 
 
+# Which networks' outputs each term reads (the stereo terms read the target's disparity too).
+DEPTH_TERMS = ("dvs", "ds", "dc", "mc", "fc")
+FLOW_TERMS = ("fvs", "fs", "dc", "mc", "fc")
+SOURCE_DEPTH_TERMS = ("dvs", "dc", "mc")   # through the HMP, where flow exists
+
+
+def needed_networks(weights):
+    """(depth and motion needed, flow needed) for these loss weights."""
+    return (any(getattr(weights, n) != 0 for n in DEPTH_TERMS), any(getattr(weights, n) != 0 for n in FLOW_TERMS))
+
+
 def needs_source_depth(weights, with_flow):
     """Whether a term uses the source frames' depth: only the HMP does (M_d, hence S, and L_dc),
     which runs where flow exists and view synthesis, L_dc or L_mc train the depth. Without flow
     (stage 1) and for L_fc alone (stage 3b: the rigid flow, from the target's depth) it is not."""
-    return with_flow and any(getattr(weights, n) != 0 for n in ("dvs", "dc", "mc"))
+    return with_flow and any(getattr(weights, n) != 0 for n in SOURCE_DEPTH_TERMS)
 
 
 def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_st, poses_ts, K, weights,
@@ -190,14 +201,14 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         Terms whose weight is 0 are not computed (reported as 0).
     """
     num_scales = len(disp_target) if disp_target is not None else len(flows_ts[0])
-    needs_flow = [n for n in ("fvs", "fs", "dc", "mc", "fc") if getattr(weights, n) != 0]
+    needs_flow = [n for n in FLOW_TERMS if getattr(weights, n) != 0]
     if flows_ts is None and needs_flow:
         raise ValueError(f"snippet_losses: the terms {needs_flow} need flows, but flows_ts is None")
     zero = target.new_zeros(())
     sums = {f.name: zero for f in fields(LossTerms)}
     total = zero
     need = {name: getattr(weights, name) != 0 for name in sums}
-    need_depth = need["dvs"] or need["ds"] or need["dc"] or need["mc"] or need["fc"]
+    need_depth = needed_networks(weights)[0]
     if disp_target is None and (need_depth or stereo is not None):
         raise ValueError("snippet_losses: the weighted depth terms need disp_target, got None")
     full_hmp = needs_source_depth(weights, flows_ts is not None)

@@ -27,7 +27,7 @@ import torch.distributed as dist
 from . import config as cfg
 from .data.synthetic import SyntheticSnippets
 from .geometry import pose_vec_to_mat
-from .losses import LossWeights, needs_source_depth, snippet_losses
+from .losses import LossWeights, needed_networks, needs_source_depth, snippet_losses
 from .models import DepthNet, MotionNet, OptFlowNet
 from .inference import Networks
 from .synthetic_eval import baselines, evaluate_networks
@@ -101,13 +101,14 @@ def _autocast(config):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16")
 
 
-def run_depth(nets, batch, stage, config, sources=True):
+def run_depth(nets, batch, stage, config, weights):
     """Disparities of (target, [source 0, source 1]): each frame's depth once per step, one
-    DepthNet call on the 3B frames; with sources=False (no loss term uses the sources' depth)
-    on the B targets only, and (target, None). (With batch norm on, its statistics then come
-    from the targets alone.)"""
+    DepthNet call on the 3B frames; where no weighted term uses the sources' depth, on the B
+    targets only, and (target, None). (With batch norm on, its statistics then come from the
+    targets alone.)"""
     target = batch["target"]
     B = target.shape[0]
+    sources = needs_source_depth(weights, needed_networks(weights)[1])
     frames = torch.cat([target, batch["sources"][:, 0], batch["sources"][:, 1]]) if sources else target
     with torch.set_grad_enabled(stage.train == "depth_motion"), _autocast(config):
         disps = [d.float() for d in nets["depth"](_layout(frames, config))]
@@ -136,12 +137,6 @@ def run_flow(nets, batch, stage, config):
     return [[f[:B] for f in forward], [f[B:] for f in forward]], [[f[:B] for f in backward], [f[B:] for f in backward]]
 
 
-def needed_networks(weights):
-    """(depth and motion needed, flow needed) for these loss weights."""
-    return (any(getattr(weights, n) for n in ("dvs", "ds", "dc", "mc", "fc")),
-            any(getattr(weights, n) for n in ("fvs", "fs", "dc", "mc", "fc")))
-
-
 def stage_losses(batch, stage, config, weights, disp_t, disp_s, poses, flows_ts, flows_st):
     """The loss terms of a batch given the networks' outputs (None where a stage needs none)."""
     stereo = (batch["target_right"], float(batch["baseline"][0])) \
@@ -157,7 +152,7 @@ def forward_losses(nets, batch, stage, config):
     need_depth, need_flow = needed_networks(weights)
     disp_t = disp_s = poses = flows_ts = flows_st = None
     if need_depth:
-        disp_t, disp_s = run_depth(nets, batch, stage, config, sources=needs_source_depth(weights, need_flow))
+        disp_t, disp_s = run_depth(nets, batch, stage, config, weights)
         poses = run_motion(nets, batch, stage, config)
     if need_flow:
         flows_ts, flows_st = run_flow(nets, batch, stage, config)

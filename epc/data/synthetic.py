@@ -216,6 +216,12 @@ def _upright(pose):
     return bool(R[1, 0] == 0 and R[1, 1] == 1 and R[1, 2] == 0 and R[0, 1] == 0 and R[2, 1] == 0)
 
 
+def _world_to_camera(pose):
+    """The world-to-camera transform (4, 4) float32 of a camera-to-world pose (numpy), inverted
+    in float64."""
+    return np.linalg.inv(pose.astype(np.float64)).astype(_F)
+
+
 def _reciprocal(d):
     return _F(1) / np.where(np.abs(d) < _F(1e-9), _F(1e-9), d)
 
@@ -330,7 +336,7 @@ def screen_rectangles(lo, hi, pose, K, height, width, near=0.1, max_depth=SKY_DE
     rectangle covered by each box's projection after clipping it at the near plane, with a
     margin. All boxes at once (numpy float32; pose (4, 4) and K numpy)."""
     corners = np.where(_CORNER_BITS, hi[:, None], lo[:, None])                          # (B, 8, 3)
-    world_to_cam = torch.linalg.inv(torch.from_numpy(pose)).numpy()
+    world_to_cam = _world_to_camera(pose)
     cam = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
     a, b = cam[:, _EDGES[:, 0]], cam[:, _EDGES[:, 1]]                                   # (B, 12, 3)
     s = np.clip((_F(near) - a[..., 2]) / (b[..., 2] - a[..., 2] + _F(1e-12)), 0, 1)[..., None]
@@ -537,7 +543,7 @@ def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, flow, occlusion=N
     velocity * step) into flow and, if given, the occlusion (1, H, W) into occlusion: 1 where a
     pixel of a is hidden in b or leaves the image. numpy; pose_b and K torch."""
     H, W = hits_a.depth.shape
-    world_to_cam = np.linalg.inv(pose_b.numpy().astype(np.float64)).astype(_F)
+    world_to_cam = _world_to_camera(pose_b.numpy())
     R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
     moved = []
     for k in range(3):     # world points moved with their objects
