@@ -49,12 +49,13 @@ class StageConfig:
 
 
 def algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, rounds=2, lr=2e-4, lr_round=2e-5,
-               fc=0.005):
-    """The stages of the paper's Algorithm 1."""
-    stages = [StageConfig("1_depth_motion", "depth_motion", [1, 0, 1, 0, 0, 0, 0], 0.0, lr, steps_depth),
+               fc=0.005, ds=1.0, mc=0.25):
+    """The stages of the paper's Algorithm 1 (ds: lambda_ds of the depth stages, mc: lambda_mc of the
+    rounds; the paper's 1 and 0.25)."""
+    stages = [StageConfig("1_depth_motion", "depth_motion", [1, 0, ds, 0, 0, 0, 0], 0.0, lr, steps_depth),
               StageConfig("2_flow", "flow", [0, 1, 0, 1, 0, 0, 0], 0.0, lr, steps_flow)]
     for r in range(1, rounds + 1):
-        stages.append(StageConfig(f"3a_depth_round{r}", "depth_motion", [1, 0, 1, 0, 0.05, 0.25, 0], 0.01, lr_round,
+        stages.append(StageConfig(f"3a_depth_round{r}", "depth_motion", [1, 0, ds, 0, 0.05, mc, 0], 0.01, lr_round,
                                   steps_depth_round))
         stages.append(StageConfig(f"3b_flow_round{r}", "flow", [0, 1, 0, 1, 0, 0, fc], 0.01, lr_round, steps_flow_round))
     return stages
@@ -64,9 +65,16 @@ def algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, rou
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
-    # The default run: Algorithm 1 shortened to fit about 12 minutes on 2 CPU cores (lr 1e-4 in the
-    # consistency rounds instead of the paper's 2e-5, which assumes 180K iterations before them).
-    stages: List[StageConfig] = field(default_factory=lambda: algorithm1(600, 400, 70, 70, lr_round=1e-4))
+    # The default run: Algorithm 1 shortened to fit about 12 minutes on 2 CPU cores, with two measured
+    # departures (README, "Training"): lambda_ds 0.01, since on the mean-normalised disparity the paper's
+    # 1 flattens the depth to a constant (0.1 and 1: abs_rel 0.515-0.518, the median-scaled constant's);
+    # lambda_mc 0 in the rounds, since 400 flow steps leave a flow worse than zero flow and L_mc pulls
+    # depth and pose onto it (round 1: abs_rel 0.271 -> 0.289, ATE 0.033 -> 0.113; without: 0.259, 0.035).
+    stages: List[StageConfig] = field(default_factory=lambda: algorithm1(3000, 400, 70, 70, ds=0.01, mc=0.0))
+    # L_vs(D) where no flow exists (stage 1): "min" = per-pixel minimum over the sources (monodepth2),
+    # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see
+    # epc.losses.rigid_view_synthesis_without_flow.
+    reprojection: str = "min"
     seed: int = 0
     precision: str = "fp32"
     channels_last: bool = True         # networks and their inputs in channels-last (NHWC) memory format
@@ -91,7 +99,8 @@ def preset(name):
             for s in stages:
                 if s.train == "depth_motion":
                     s.lambdas[0] = 2.5
-        return TrainConfig(data=data, model=model, stages=stages, checkpoint_every=2000, log_every=50, image_every=1000)
+        return TrainConfig(data=data, model=model, stages=stages, reprojection="inside_mean", checkpoint_every=2000,
+                           log_every=50, image_every=1000)
     raise ValueError(f"unknown preset {name!r}: choose from 'default', 'kitti-mono', 'kitti-stereo'")
 
 
@@ -304,6 +313,9 @@ def validate(config):
             raise ValueError(f"config: model.{name} must be a finite number > 0, got {getattr(m, name)}")
     if not (math.isfinite(m.min_disp) and m.min_disp >= 0):
         raise ValueError(f"config: model.min_disp must be a finite number >= 0, got {m.min_disp}")
+    from .losses import REPROJECTIONS
+    if config.reprojection not in REPROJECTIONS:
+        raise ValueError(f"config: reprojection must be one of {REPROJECTIONS}, got {config.reprojection!r}")
     if config.precision not in PRECISIONS:
         raise ValueError(f"config: precision must be one of {PRECISIONS}, got {config.precision!r}")
     if not config.stages:

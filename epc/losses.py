@@ -176,8 +176,37 @@ def needs_source_depth(weights, with_flow):
     return with_flow and any(getattr(weights, n) != 0 for n in SOURCE_DEPTH_TERMS)
 
 
+REPROJECTIONS = ("min", "inside_mean")
+
+
+def rigid_view_synthesis_without_flow(image, sources, depth, K, poses_ts, reprojection="min"):
+    """L_vs(D) of one scale where no flow exists yet (stage 1: V = 1, S = 0), summed over the sources.
+
+    reprojection "min" (the default run): per pixel, the smaller structural cost of the sources
+    (monodepth2's minimum reprojection; a match outside a source samples its border, so that
+    source's cost is high there and the other one is taken), mean over pixels, times the number
+    of sources so that it weighs as the sum does. Without it, pixels seen in one source only
+    (the image borders under forward motion) get no consistent gradient, and DepthNet drifts to
+    infinite depth there (measured: abs_rel 0.70 against 0.29 after 1,500 steps).
+    reprojection "inside_mean" (the paper's sum over sources, V = 1): each source's cost over
+    the pixels whose match falls inside it, normalised by their number.
+    """
+    if reprojection not in REPROJECTIONS:
+        raise ValueError(f"reprojection must be one of {REPROJECTIONS}, got {reprojection!r}")
+    padding = "border" if reprojection == "min" else "zeros"
+    costs, masks = [], []
+    for I_s, T in zip(sources, poses_ts):
+        rigid, _ = epc_ops.rigid_flow(depth, K, T)
+        synthesized, inside = epc_ops.warp(I_s, rigid, padding)
+        costs.append(structural_cost(image, synthesized))
+        masks.append(inside)
+    if reprojection == "min":
+        return len(costs) * torch.stack(costs).min(0).values.mean()
+    return sum(masked_mean(c, m) for c, m in zip(costs, masks))
+
+
 def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_st, poses_ts, K, weights,
-                   alpha_s=0.0, stereo=None):
+                   alpha_s=0.0, stereo=None, reprojection="inside_mean"):
     """All loss terms of one batch of snippets, and the weighted total (method.md's full loss).
 
     Args:
@@ -193,6 +222,8 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         weights: :class:`LossWeights`. alpha_s: moving-mask sharpness.
         stereo: optional ``(image_right (B,3,H,W), baseline)``: adds the stereo terms, using the
             second disparity channel of disp_target as the right image's.
+        reprojection: how L_vs(D) combines the sources where no flow exists (stage 1), see
+            :func:`rigid_view_synthesis_without_flow`.
 
     Returns:
         (total, LossTerms). The total is
@@ -242,15 +273,7 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
             if not need_depth:
                 continue
             if F_ts is None:
-                # No flow yet (stage 1): no visibility or moving mask, as the paper's depth-only
-                # stage; only pixels whose match falls outside the source image are left out (they
-                # carry no information, and counting them punishes every forward motion).
-                with scope("loss.dvs"):
-                    rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
-                    if need["dvs"]:
-                        synthesized, inside = epc_ops.warp(I_s, rigid)
-                        terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, synthesized, inside)
-                continue
+                continue   # no flow yet (stage 1): L_vs(D) over both sources below
             if not full_hmp:
                 # L_fc alone (stage 3b) needs only the rigid flow, held fixed, and V: no HMP.
                 if need["fc"]:
@@ -278,6 +301,10 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
                 if need["fc"]:
                     terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, parsed.rigid_flow.detach()),
                                                             1 - parsed.visibility)
+        if need_depth and flows_ts is None and need["dvs"]:
+            with scope("loss.dvs"):
+                terms["dvs"] = rigid_view_synthesis_without_flow(I_t, [p[l] for p in source_pyramids], depth_t, K_l,
+                                                                 poses_ts, reprojection)
         if stereo is not None and (need["cvs"] or need["cs"] or need["lr"]):
             with scope("loss.stereo"):
                 for name, value in stereo_terms(I_t, right_pyramid[l], disp_target[l], K_l, stereo[1]).items():

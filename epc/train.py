@@ -143,7 +143,7 @@ def stage_losses(batch, stage, config, weights, disp_t, disp_s, poses, flows_ts,
         if config.data.stereo and stage.train == "depth_motion" else None
     sources = batch["sources"]
     return snippet_losses(batch["target"], [sources[:, 0], sources[:, 1]], disp_t, disp_s, flows_ts, flows_st, poses,
-                          batch["K"], weights, stage.alpha_s, stereo=stereo)
+                          batch["K"], weights, stage.alpha_s, stereo=stereo, reprojection=config.reprojection)
 
 
 def forward_losses(nets, batch, stage, config):

@@ -99,6 +99,55 @@ def test_weights_from_the_paper_vector():
         LossWeights.from_vector([1, 0, 1])
 
 
+def _shifted_snippet(shift=3, Z=2.0):
+    """A fronto-parallel plane at depth Z seen by a camera translating along x: source 0 shows the
+    target's content shifted by -shift pixels, source 1 by +shift, so the target's first `shift`
+    columns fall outside source 0 and its last ones outside source 1."""
+    H, W = 16, 40
+    wide = textured(1, H, W + 2 * shift)
+    target, sources = wide[..., shift:shift + W], [wide[..., 2 * shift:], wide[..., :W]]
+    K = camera(1, H, W, torch.float64)
+    tx = shift * Z / K[0, 0, 0].item()
+    poses = []
+    for sign in (-1, 1):
+        T = torch.eye(4, dtype=torch.float64)[None].clone()
+        T[0, 0, 3] = sign * tx
+        poses.append(T)
+    return target, sources, torch.full((1, 1, H, W), Z, dtype=torch.float64), K, poses
+
+
+def test_minimum_reprojection_takes_the_source_that_sees_each_pixel():
+    target, sources, depth, K, poses = _shifted_snippet()
+    rvs = losses.rigid_view_synthesis_without_flow
+    # Right depth: every pixel is seen by one source at least, so the minimum is exactly 0; the
+    # in-view mean is not (SSIM windows next to the out-of-view columns reach the zero padding) ...
+    assert rvs(target, sources, depth, K, poses, "min") < 1e-12
+    assert rvs(target, sources, depth, K, poses, "inside_mean") > 0.005
+    # ... and any other depth costs more.
+    for wrong in (0.7, 1.5):
+        assert rvs(target, sources, depth * wrong, K, poses, "min") > 0.01
+    # Each pixel's gradient comes from the source it takes: where source 0 matches exactly, a garbage
+    # source 1 (and its pose) receives none.
+    pose_1 = poses[1].clone().requires_grad_()
+    garbage = torch.rand_like(sources[1])
+    value = rvs(target, [target, garbage], depth, K, [torch.eye(4, dtype=torch.float64)[None], pose_1], "min")
+    value.backward()
+    assert value < 1e-12 and pose_1.grad.abs().max() == 0
+    with pytest.raises(ValueError, match="reprojection must be one of"):
+        rvs(target, sources, depth, K, poses, "median")
+
+
+def test_minimum_reprojection_weighs_as_the_sum_over_sources_when_they_agree():
+    torch.manual_seed(0)
+    image, other = torch.rand(2, 1, 3, 12, 16, dtype=torch.float64)
+    K = camera(1, 12, 16, torch.float64)
+    still = [torch.eye(4, dtype=torch.float64)[None]] * 2
+    depth = torch.full((1, 1, 12, 16), 3.0, dtype=torch.float64)
+    rvs = losses.rigid_view_synthesis_without_flow
+    torch.testing.assert_close(rvs(image, [other, other], depth, K, still, "min"),
+                               rvs(image, [other, other], depth, K, still, "inside_mean"))
+
+
 @pytest.fixture(scope="module")
 def tiny_nets():
     torch.manual_seed(0)

@@ -182,6 +182,7 @@ def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
     ("stages.9.steps=1", "no stage '9'; the stages are 0 = '1_depth_motion', 1 = '2_flow'"),
     ("stages.4_flow.steps=1", "no stage '4_flow'"),
     ("precision=fp16", "precision must be one of"),
+    ("reprojection=average", "reprojection must be one of"),
     ("model.flow_width=0", "model.flow_width must be a finite number > 0"),
     ("image_every=0", "image_every must be >= 1"),
     ("data.stereo=yes", "data.stereo must be true or false"),
@@ -246,6 +247,19 @@ def test_kitti_presets_follow_the_paper():
     assert mono.stages[2].lambdas == [1, 0, 1, 0, 0.05, 0.25, 0] and mono.stages[3].lambdas[6] == 0.005
     assert stereo.stages[0].steps == 145_000 and stereo.stages[0].lambdas[0] == 2.5 and stereo.stages[3].lambdas[6] == 0.02
     assert stereo.data.stereo and mono.stages[2].alpha_s == 0.01 and mono.stages[0].alpha_s == 0
+    assert mono.stages[0].lambdas == [1, 0, 1, 0, 0, 0, 0] and mono.reprojection == stereo.reprojection == "inside_mean"
+
+
+def test_default_run_departs_from_the_paper_only_where_measured():
+    # lambda_ds 0.01 (the paper's 1 flattens the mean-normalised disparity), lambda_mc 0 (the short
+    # stage 2's flow is worse than zero flow) and the per-pixel minimum reprojection in stage 1; every
+    # other lambda, alpha_s and learning rate is Algorithm 1's.
+    c = cfg.preset("default")
+    assert c.reprojection == "min"
+    assert [s.lambdas for s in c.stages[:4]] == [[1, 0, 0.01, 0, 0, 0, 0], [0, 1, 0, 1, 0, 0, 0],
+                                                 [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 0.005]]
+    assert [s.lr for s in c.stages] == [2e-4, 2e-4, 2e-5, 2e-5, 2e-5, 2e-5]
+    assert [s.alpha_s for s in c.stages] == [0, 0, 0.01, 0.01, 0.01, 0.01]
 
 
 def test_stereo_and_bf16_steps_are_finite(tmp_path):
