@@ -179,7 +179,7 @@ def needs_source_depth(weights, with_flow):
 REPROJECTIONS = ("min", "inside_mean")
 
 
-def rigid_view_synthesis_without_flow(image, sources, depth, K, poses_ts, reprojection="min"):
+def rigid_view_synthesis_without_flow(image, sources, depth, K, poses_ts, reprojection):
     """L_vs(D) of one scale where no flow exists yet (stage 1: V = 1, S = 0), summed over the sources.
 
     reprojection "min" (the default run): per pixel, the smaller structural cost of the sources
@@ -256,55 +256,57 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         if need["ds"]:
             with scope("loss.ds"):
                 terms["ds"] = 2 ** l * disparity_smoothness(disp_target[l][:, :1], I_t)
-        for s, I_s_pyr in enumerate(source_pyramids):
-            I_s = I_s_pyr[l]
-            F_ts, F_st = (flows_ts[s][l], flows_st[s][l]) if flows_ts is not None else (None, None)
-            V_t = None     # the target's visibility in this source, once computed
-            if F_ts is not None and (need["fvs"] or need["fs"]):
-                # Both flow directions are trained: each warps the other frame onto its own.
-                with scope("loss.fvs"):
-                    V_t, V_s = epc_ops.visibility(F_st), epc_ops.visibility(F_ts)
-                    if need["fvs"]:
-                        terms["fvs"] = terms["fvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, F_ts)[0], V_t) \
-                            + view_synthesis_loss(I_s, epc_ops.warp(I_t, F_st)[0], V_s)
-                if need["fs"]:
-                    with scope("loss.fs"):
-                        terms["fs"] = terms["fs"] + 2 ** l * (flow_smoothness(F_ts, I_t) + flow_smoothness(F_st, I_s))
-            if not need_depth:
-                continue
-            if F_ts is None:
-                continue   # no flow yet (stage 1): L_vs(D) over both sources below
-            if not full_hmp:
-                # L_fc alone (stage 3b) needs only the rigid flow, held fixed, and V: no HMP.
-                if need["fc"]:
-                    with scope("loss.consistency"):
-                        with torch.no_grad():
-                            rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
-                        V_t = epc_ops.visibility(F_st) if V_t is None else V_t
-                        terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, rigid), 1 - V_t)
-                continue
-            depth_s = 1 / disp_sources[s][l][:, :1]
-            # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.
-            with scope("hmp"):
-                parsed = parse_motion(depth_t, depth_s, F_ts.detach(), F_st.detach(), K_l, poses_ts[s], alpha_s)
-                rigid_mask = parsed.visibility * (1 - parsed.moving_mask.detach())
-            with scope("loss.dvs"):
-                if need["dvs"]:
-                    terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, parsed.rigid_flow)[0],
-                                                                      rigid_mask)
-            with scope("loss.consistency"):
-                if need["dc"]:
-                    terms["dc"] = terms["dc"] + depth_consistency(parsed, rigid_mask)
-                if need["mc"]:
-                    terms["mc"] = terms["mc"] + masked_mean(flow_difference(F_ts.detach(), parsed.rigid_flow),
-                                                            rigid_mask)
-                if need["fc"]:
-                    terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, parsed.rigid_flow.detach()),
-                                                            1 - parsed.visibility)
-        if need_depth and flows_ts is None and need["dvs"]:
-            with scope("loss.dvs"):
-                terms["dvs"] = rigid_view_synthesis_without_flow(I_t, [p[l] for p in source_pyramids], depth_t, K_l,
-                                                                 poses_ts, reprojection)
+        if flows_ts is None:
+            # No flow yet (stage 1): V = 1 and S = 0, the sources combined as `reprojection` says.
+            if need["dvs"]:
+                with scope("loss.dvs"):
+                    terms["dvs"] = rigid_view_synthesis_without_flow(I_t, [p[l] for p in source_pyramids], depth_t,
+                                                                     K_l, poses_ts, reprojection)
+        else:
+            for s, I_s_pyr in enumerate(source_pyramids):
+                I_s = I_s_pyr[l]
+                F_ts, F_st = flows_ts[s][l], flows_st[s][l]
+                V_t = None     # the target's visibility in this source, once computed
+                if need["fvs"] or need["fs"]:
+                    # Both flow directions are trained: each warps the other frame onto its own.
+                    with scope("loss.fvs"):
+                        V_t, V_s = epc_ops.visibility(F_st), epc_ops.visibility(F_ts)
+                        if need["fvs"]:
+                            terms["fvs"] = terms["fvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, F_ts)[0], V_t) \
+                                + view_synthesis_loss(I_s, epc_ops.warp(I_t, F_st)[0], V_s)
+                    if need["fs"]:
+                        with scope("loss.fs"):
+                            terms["fs"] = terms["fs"] + 2 ** l * (flow_smoothness(F_ts, I_t)
+                                                                  + flow_smoothness(F_st, I_s))
+                if not need_depth:
+                    continue
+                if not full_hmp:
+                    # L_fc alone (stage 3b) needs only the rigid flow, held fixed, and V: no HMP.
+                    if need["fc"]:
+                        with scope("loss.consistency"):
+                            with torch.no_grad():
+                                rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
+                            V_t = epc_ops.visibility(F_st) if V_t is None else V_t
+                            terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, rigid), 1 - V_t)
+                    continue
+                depth_s = 1 / disp_sources[s][l][:, :1]
+                # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.
+                with scope("hmp"):
+                    parsed = parse_motion(depth_t, depth_s, F_ts.detach(), F_st.detach(), K_l, poses_ts[s], alpha_s)
+                    rigid_mask = parsed.visibility * (1 - parsed.moving_mask.detach())
+                with scope("loss.dvs"):
+                    if need["dvs"]:
+                        terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, parsed.rigid_flow)[0],
+                                                                          rigid_mask)
+                with scope("loss.consistency"):
+                    if need["dc"]:
+                        terms["dc"] = terms["dc"] + depth_consistency(parsed, rigid_mask)
+                    if need["mc"]:
+                        terms["mc"] = terms["mc"] + masked_mean(flow_difference(F_ts.detach(), parsed.rigid_flow),
+                                                                rigid_mask)
+                    if need["fc"]:
+                        terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, parsed.rigid_flow.detach()),
+                                                                1 - parsed.visibility)
         if stereo is not None and (need["cvs"] or need["cs"] or need["lr"]):
             with scope("loss.stereo"):
                 for name, value in stereo_terms(I_t, right_pyramid[l], disp_target[l], K_l, stereo[1]).items():
