@@ -109,9 +109,15 @@ class DepthNet(nn.Module):
                 parts.append(_crop_like(F.interpolate(disp, scale_factor=2, mode="bilinear", align_corners=False), ref))
             x = iconv(torch.cat(parts, 1))
             if level >= 3:
-                disp = self.max_disp * torch.sigmoid(self.predict[level - 3](x)) + self.min_disp
+                disp = self._disparity(self.predict[level - 3], x)
                 disparities.append(disp)
         return disparities[::-1]
+
+    def _disparity(self, head, x):
+        # The disparity head runs in float32 even under bf16 autocast: a bfloat16 disparity keeps
+        # 8 significant bits, so depth = 1 / disp would move in steps of 0.4-0.8%.
+        with torch.autocast(x.device.type, enabled=False):
+            return self.max_disp * torch.sigmoid(head(x.float())) + self.min_disp
 
 
 class MotionNet(nn.Module):
