@@ -62,7 +62,8 @@ class DepthNet(nn.Module):
     10 * sigmoid + 0.01, depth = 1 / disp; the paper's (0, 0.3) is
     ``max_disp=0.3, min_disp=0``). ``batch_norm``: BN on every conv (the
     paper's stereo setting). ``outputs=2``: left and right disparities from
-    the left image (left-right consistency for stereo training).
+    the left image (left-right consistency for stereo training). Under autocast the
+    disparity heads still run in float32 (the outputs are float32).
 
     forward(image (B, 3, H, W)) -> list of 4 disparities (B, outputs, H/2^s, W/2^s), finest first.
     """
