@@ -13,7 +13,7 @@ import torch
 from epc import eval as cli
 from epc.data import io
 from epc.train import train
-from test_data_loaders import DATE, DRIVE, data, write_frame
+from test_data_loaders import DATE, DRIVE, data
 from test_train import tiny_config
 
 

@@ -4,7 +4,6 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import epc_ops
 from conftest import LAYOUTS, assert_close, layout_view, strided_variants
 from op_specs import SPEC_IDS, SPECS, adversarial, differentiable_outputs, outputs
 

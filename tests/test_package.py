@@ -2,7 +2,6 @@ import doctest
 import subprocess
 import sys
 
-import pytest
 import torch
 
 import epc_ops

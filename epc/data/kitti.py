@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 import torch
 
+from .. import geometry
 from . import io
 
 __all__ = ["split_path", "scale_intrinsics", "resize_image", "KittiRawSnippets", "KittiFlow",
@@ -67,14 +68,8 @@ def split_path(name, filename):
 def scale_intrinsics(K, orig_size, new_size):
     """K (3, 3) of an image of orig_size (H, W) rescaled to new_size (H, W): fx, cx by
     W_new / W_orig; fy, cy by H_new / H_orig. Returns a float64 copy."""
-    K = np.array(K, dtype=np.float64)
-    sy = new_size[0] / orig_size[0]
-    sx = new_size[1] / orig_size[1]
-    K[0, 0] *= sx
-    K[0, 2] *= sx
-    K[1, 1] *= sy
-    K[1, 2] *= sy
-    return K
+    K = torch.as_tensor(np.asarray(K, dtype=np.float64))
+    return geometry.scale_intrinsics(K, new_size[1] / orig_size[1], new_size[0] / orig_size[0]).numpy()
 
 
 def resize_image(img, height, width):
