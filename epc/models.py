@@ -62,8 +62,7 @@ class DepthNet(nn.Module):
     10 * sigmoid + 0.01, depth = 1 / disp; the paper's (0, 0.3) is
     ``max_disp=0.3, min_disp=0``). ``batch_norm``: BN on every conv (the
     paper's stereo setting). ``outputs=2``: left and right disparities from
-    the left image (left-right consistency for stereo training). Under autocast the
-    disparity heads still run in float32 (the outputs are float32).
+    the left image (left-right consistency for stereo training).
 
     forward(image (B, 3, H, W)) -> list of 4 disparities (B, outputs, H/2^s, W/2^s), finest first.
     """
@@ -110,15 +109,9 @@ class DepthNet(nn.Module):
                 parts.append(_crop_like(F.interpolate(disp, scale_factor=2, mode="bilinear", align_corners=False), ref))
             x = iconv(torch.cat(parts, 1))
             if level >= 3:
-                disp = self._disparity(self.predict[level - 3], x)
+                disp = self.max_disp * torch.sigmoid(self.predict[level - 3](x)) + self.min_disp
                 disparities.append(disp)
         return disparities[::-1]
-
-    def _disparity(self, head, x):
-        # The disparity head runs in float32 even under bf16 autocast: a bfloat16 disparity keeps
-        # 8 significant bits, so depth = 1 / disp would move in steps of 0.4-0.8%.
-        with torch.autocast(x.device.type, enabled=False):
-            return self.max_disp * torch.sigmoid(head(x.float())) + self.min_disp
 
 
 class MotionNet(nn.Module):

@@ -33,18 +33,6 @@ def test_depthnet_stereo_outputs_and_batch_norm():
     assert disps[0].shape == (2, 2, 32, 48) and disps[3].shape == (2, 2, 4, 6)
 
 
-def test_depthnet_disparity_head_stays_float32_under_bf16_autocast():
-    torch.manual_seed(0)
-    net = DepthNet(width=0.125)
-    image = torch.rand(2, 3, 64, 96)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        disps = net(image)
-    assert all(d.dtype == torch.float32 for d in disps)
-    # Not rounded to bfloat16 (8 significant bits): the values keep float32 digits.
-    finest = disps[0]
-    assert (finest != finest.to(torch.bfloat16).float()).float().mean() > 0.5
-
-
 def test_motionnet_outputs_small_poses_per_source():
     poses = MotionNet(width=0.25)(torch.randn(3, 9, 64, 96))
     assert poses.shape == (3, 2, 6)
