@@ -193,16 +193,15 @@ def rigid_view_synthesis_without_flow(image, sources, depth, K, poses_ts, reproj
     """
     if reprojection not in REPROJECTIONS:
         raise ValueError(f"reprojection must be one of {REPROJECTIONS}, got {reprojection!r}")
-    padding = "border" if reprojection == "min" else "zeros"
-    costs, masks = [], []
+    per_source = []   # "min": each source's cost map; "inside_mean": each source's in-view mean
     for I_s, T in zip(sources, poses_ts):
         rigid, _ = epc_ops.rigid_flow(depth, K, T)
-        synthesized, inside = epc_ops.warp(I_s, rigid, padding)
-        costs.append(structural_cost(image, synthesized))
-        masks.append(inside)
+        synthesized, inside = epc_ops.warp(I_s, rigid, "border" if reprojection == "min" else "zeros")
+        cost = structural_cost(image, synthesized)
+        per_source.append(cost if reprojection == "min" else masked_mean(cost, inside))
     if reprojection == "min":
-        return len(costs) * torch.stack(costs).min(0).values.mean()
-    return sum(masked_mean(c, m) for c, m in zip(costs, masks))
+        return len(per_source) * torch.stack(per_source).min(0).values.mean()
+    return sum(per_source)
 
 
 def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_st, poses_ts, K, weights,
