@@ -25,6 +25,10 @@ TORCH_LIBRARY(epc, m) {
       "rigid_flow_backward(Tensor grad_flow, Tensor grad_z, Tensor depth, Tensor K, "
       "Tensor T, float min_depth, bool need_depth, bool need_K, bool need_T) "
       "-> (Tensor, Tensor, Tensor)");
+  m.def("structural_cost(Tensor image, Tensor synthesized, float beta) -> Tensor");
+  m.def(
+      "structural_cost_backward(Tensor grad, Tensor image, Tensor synthesized, float beta, "
+      "bool need_image, bool need_synthesized) -> (Tensor, Tensor)");
 }
 
 // `import epc_ops._C` loads this library, which runs the registrations above;

@@ -9,7 +9,7 @@ Times one full training step of each stage kind of Algorithm 1 (1: depth+motion,
   each network's outputs to its weights);
 - the losses' forward, split by term and the HMP (``torch.profiler.record_function``
   scopes in epc.losses), and their backward;
-- the four epc_ops operators (profiler self time of ``epc::*`` forward and
+- the five epc_ops operators (profiler self time of ``epc::*`` forward and
   backward kernels, wherever they run: in the losses and inside PWC-Net);
 - the optimizer step; and the peak resident memory of the process.
 
@@ -37,7 +37,7 @@ import torch
 from .models import INPUT_MULTIPLE
 
 STAGES = {"1": "1_depth_motion", "2": "2_flow", "3a": "3a_depth_round1", "3b": "3b_flow_round1"}
-OPERATORS = ("warp", "splat", "cost_volume", "rigid_flow")
+OPERATORS = ("warp", "splat", "cost_volume", "rigid_flow", "structural_cost")
 
 
 def make_config(height, width, precision, width_multiplier):

@@ -31,36 +31,16 @@ scope = torch.profiler.record_function
 
 BETA = 0.85                # weight of the SSIM part of the structural matching cost
 ALPHA_E = 10.0             # edge-aware smoothness sharpness
-SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2
 FLOW_SMOOTHNESS_SCALE = 20.0
 EPS = 1e-7
 
 
-def box_mean3(x):
-    """The 3x3 mean of every interior pixel of x (B, C, H, W) -> (B, C, H - 2, W - 2): what
-    F.avg_pool2d(x, 3, 1) computes, as a depthwise convolution with a constant kernel (oneDNN;
-    3.6x faster forward and backward than avg_pool2d on this CPU at 128x416, where avg_pool2d
-    was a third of a stage-3 loss step)."""
-    C = x.shape[1]
-    return F.conv2d(x, x.new_full((C, 1, 3, 3), 1 / 9), groups=C)
-
-
-def ssim(x, y):
-    """SSIM map over 3x3 windows (average pooling, reflection padding), clamped to [0, 1]."""
-    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y, xx, yy, xy = box_mean3(torch.cat([x, y, x * x, y * y, x * y], 1)).chunk(5, 1)
-    sigma_x = xx - mu_x ** 2
-    sigma_y = yy - mu_y ** 2
-    sigma_xy = xy - mu_x * mu_y
-    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
-    denominator = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
-    return (numerator / denominator).clamp(0, 1)
-
-
 def structural_cost(image, synthesized, beta=BETA):
-    """s(I, I^) = (1 - beta) |I - I^| + beta (1 - SSIM(I, I^)) / 2, mean over channels: (B, 1, H, W)."""
-    cost = (1 - beta) * (image - synthesized).abs() + beta * (1 - ssim(image, synthesized)) / 2
-    return cost.mean(1, keepdim=True)
+    """s(I, I^) = (1 - beta) |I - I^| + beta (1 - SSIM(I, I^)) / 2, mean over channels: (B, 1, H, W).
+    SSIM over 3x3 windows (reflection padding, C1 = 0.01^2, C2 = 0.03^2, clamped to [0, 1]); one C++
+    operator, epc_ops.structural_cost (3.3x faster forward and backward than the PyTorch formula,
+    epc_ops.reference.structural_cost, at 64x192)."""
+    return epc_ops.structural_cost(image, synthesized, beta)
 
 
 def masked_mean(value, mask):
@@ -154,8 +134,16 @@ class LossTerms:
 
 
 def _pyramid(image, num_scales):
+    """The image at 1, 1/2, ..., 1/2^(num_scales-1) of its size, each pixel the mean of the ones it
+    covers (area interpolation; for sides divisible by 2^s that is avg_pool2d, the same numbers
+    at twice the speed on this CPU)."""
     H, W = image.shape[2:]
-    return [image if s == 0 else F.interpolate(image, size=(H >> s, W >> s), mode="area") for s in range(num_scales)]
+    out = [image]
+    for s in range(1, num_scales):
+        k = 2 ** s
+        out.append(F.avg_pool2d(image, k) if H % k == 0 and W % k == 0
+                   else F.interpolate(image, size=(H >> s, W >> s), mode="area"))
+    return out
 
 
 # Which networks' outputs each term reads (the stereo terms read the target's disparity too).

@@ -1,5 +1,5 @@
 """Fast CPU operators of EPC++: bilinear warp, forward splatting and visibility,
-PWC cost volume and HMP rigid-flow projection.
+PWC cost volume, HMP rigid-flow projection and the structural (SSIM + L1) matching cost.
 
 Each public function runs the C++ kernel (``torch.ops.epc.*``) for CPU tensors
 and the pure-PyTorch reference in :mod:`epc_ops.reference` on any other device.
@@ -18,6 +18,6 @@ except ImportError as error:  # pragma: no cover - exercised only on a broken in
     ) from error
 
 from . import reference  # noqa: E402
-from .ops import cost_volume, rigid_flow, splat, visibility, warp  # noqa: E402
+from .ops import cost_volume, rigid_flow, splat, structural_cost, visibility, warp  # noqa: E402
 
-__all__ = ["warp", "splat", "visibility", "cost_volume", "rigid_flow", "reference"]
+__all__ = ["warp", "splat", "visibility", "cost_volume", "rigid_flow", "structural_cost", "reference"]

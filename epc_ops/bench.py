@@ -3,9 +3,10 @@
 For each operator and shape of ops.md it times, in this one process and after
 warm-up, the median milliseconds of the forward and of forward+backward for
 our C++ kernel, the pure-PyTorch reference and the best existing CPU
-implementation (for warp: grid_sample; for the others the reference *is* that
-implementation: one scatter_add over 4 corners, the loop over the 81 shifts,
-the monodepth2-style composition). It prints ratios, and the floor: the bytes
+implementation (for warp: grid_sample; for structural_cost: monodepth2's SSIM,
+reflection padding and five 3x3 average poolings; for the others the reference
+*is* that implementation: one scatter_add over 4 corners, the loop over the 81
+shifts, the monodepth2-style composition). It prints ratios, and the floor: the bytes
 that must move at 15 GB/s or the FLOPs at 254 GFLOP/s (the float32 ceilings
 measured on this machine kind), whichever is larger.
 """
@@ -46,6 +47,19 @@ def grid_sample_warp(x, flow, padding_mode="zeros"):
     warped = F.grid_sample(x, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
     valid = ((px >= 0) & (px <= W - 1) & (py >= 0) & (py <= H - 1)).unsqueeze(1).to(x.dtype)
     return warped, valid
+
+
+def monodepth2_structural_cost(image, synthesized, beta=0.85):
+    """The usual PyTorch structural cost: monodepth2's SSIM (ReflectionPad2d(1), five AvgPool2d(3, 1)) and L1."""
+    x, y = F.pad(image, (1, 1, 1, 1), mode="reflect"), F.pad(synthesized, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    c1, c2 = reference.SSIM_C1, reference.SSIM_C2
+    ssim = ((2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (sigma_x + sigma_y + c2))
+    cost = (1 - beta) * (image - synthesized).abs() + beta * (1 - ssim.clamp(0, 1)) / 2
+    return cost.mean(1, keepdim=True)
 
 
 class Case:
@@ -130,11 +144,19 @@ def cases(selected, small=False):
 
             out.append(Case("rigid_flow", shape, make, {"ours": epc_ops.rigid_flow, "monodepth2": reference.rigid_flow},
                             floor_bytes=4 * 9 * N))
+    if "structural_cost" in selected:
+        for shape in sizes(IMAGE_SHAPES + [(4, 3, 64, 192)]):
+            B, C, H, W = shape
+            N = B * H * W
+            out.append(Case("structural_cost", shape, lambda B=B, C=C, H=H, W=W: (torch.rand(B, C, H, W), torch.rand(B, C, H, W)),
+                            {"ours": epc_ops.structural_cost, "reference": reference.structural_cost,
+                             "monodepth2": monodepth2_structural_cost},
+                            floor_bytes=4 * (6 * N * C + 2 * N), floor_flops=200 * N * C))
     return out
 
 
 def main(argv=None):
-    ops = ["warp", "splat", "cost_volume", "rigid_flow"]
+    ops = ["warp", "splat", "cost_volume", "rigid_flow", "structural_cost"]
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--op", nargs="*", default=ops, choices=ops, help="operators to time (default: all)")
     parser.add_argument("--repeats", type=int, default=7, help="timed repeats per cell (median reported)")

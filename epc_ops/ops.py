@@ -1,7 +1,7 @@
 """Public operators, with their autograd and fake (meta) registrations.
 
 The C++ library (epc_ops._C) defines the schemas and CPU kernels of
-torch.ops.epc.{warp, splat, cost_volume, rigid_flow} and of one backward
+torch.ops.epc.{warp, splat, cost_volume, rigid_flow, structural_cost} and of one backward
 operator each. This module registers, for each operator:
   * a fake kernel, so that torch.compile / FakeTensor can trace it;
   * its autograd formula, calling the backward operator with need_* flags so
@@ -347,3 +347,67 @@ def rigid_flow(depth, K, T, min_depth=MIN_PROJECTED_DEPTH):
     if depth.device.type != "cpu":
         return reference.rigid_flow(depth, K, T, min_depth)
     return _run_cpu(torch.ops.epc.rigid_flow, (depth, K, T), float(min_depth))
+
+
+# --------------------------------------------------------------------------- structural cost
+
+@torch.library.register_fake("epc::structural_cost")
+def _structural_cost_fake(image, synthesized, beta):
+    return image.new_empty((image.shape[0], 1, *image.shape[2:]))
+
+
+@torch.library.register_fake("epc::structural_cost_backward")
+def _structural_cost_backward_fake(grad, image, synthesized, beta, need_image, need_synthesized):
+    return _empty_unless(need_image, image), _empty_unless(need_synthesized, synthesized)
+
+
+def _structural_cost_setup(ctx, inputs, output):
+    image, synthesized, ctx.beta = inputs
+    ctx.save_for_backward(image, synthesized)
+
+
+def _structural_cost_backward(ctx, grad):
+    image, synthesized = ctx.saved_tensors
+    need = ctx.needs_input_grad[:2]
+    grads = torch.ops.epc.structural_cost_backward(grad, image, synthesized, ctx.beta, *need)
+    return (*(_none_unless(n, g) for n, g in zip(need, grads)), None)
+
+
+torch.library.register_autograd("epc::structural_cost", _structural_cost_backward,
+                                setup_context=_structural_cost_setup)
+_refuse_double_backward("epc::structural_cost_backward", "structural_cost")
+
+
+def structural_cost(image, synthesized, beta=0.85):
+    """The structural matching cost of EPC++ per pixel, mean over channels:
+    ``(1 - beta) |image - synthesized| + beta (1 - SSIM(image, synthesized)) / 2``.
+
+    SSIM over 3x3 windows of the reflection-padded planes (a size-1 axis repeats its
+    only entry), ``C1 = 0.01^2``, ``C2 = 0.03^2`` (images in [0, 1]), clamped to [0, 1]
+    (the gradient passes where SSIM is in [0, 1], as ``torch.clamp``'s).
+
+    Args:
+        image, synthesized: (B, C, H, W), the same shape, dtype and device.
+        beta: weight of the SSIM part (the paper's 0.85).
+
+    Returns:
+        (B, 1, H, W). Gradients flow to both inputs; double backward is refused.
+
+    Example:
+        >>> import torch, epc_ops
+        >>> x = torch.rand(1, 3, 4, 5)
+        >>> epc_ops.structural_cost(x, x).abs().max().item() < 1e-6
+        True
+    """
+    op = "epc_ops.structural_cost"
+    _checks.tensor(op, "image", image, "(B, C, H, W)")
+    _checks.tensor(op, "synthesized", synthesized, "(B, C, H, W)")
+    if image.shape != synthesized.shape:
+        raise ValueError(f"{op}: arguments 'image' and 'synthesized' must have the same shape, "
+                         f"got {tuple(image.shape)} and {tuple(synthesized.shape)}")
+    _checks.same_dtype_and_device(op, [("image", image), ("synthesized", synthesized)])
+    if isinstance(beta, bool) or not isinstance(beta, (int, float)):
+        raise TypeError(f"{op}: argument 'beta' must be a float, got {type(beta).__name__}")
+    if image.device.type != "cpu":
+        return reference.structural_cost(image, synthesized, beta)
+    return _run_cpu(torch.ops.epc.structural_cost, (image, synthesized), float(beta))

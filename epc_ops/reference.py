@@ -1,4 +1,4 @@
-"""Pure-PyTorch references of the four operators, with the C++ kernels' exact
+"""Pure-PyTorch references of the operators, with the C++ kernels' exact
 semantics (ops.md). They are the ground truth of the tests and the path that
 `epc_ops.*` takes for tensors on any device other than the CPU; their
 gradients come from autograd. Arguments are not checked here: the public
@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 
 MIN_PROJECTED_DEPTH = 1e-3  # SfMLearner's clamp of the projected z (points behind the camera)
+SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2   # SSIM's stabilisers for images in [0, 1] (method.md)
 
 
 def _pixel_grid(H, W, like):
@@ -99,3 +100,41 @@ def rigid_flow(depth, K, T, min_depth=MIN_PROJECTED_DEPTH):
     z = projected[:, 2:3].clamp(min=min_depth)
     flow = projected[:, :2] / z - pixels[:, :2]
     return flow.view(B, 2, H, W), z.view(B, 1, H, W)
+
+
+def _reflect_pad1(x):
+    """Pads the last two dims by one with reflection (F.pad's "reflect"); a size-1 dim repeats
+    its only entry (where F.pad refuses)."""
+    for dim in (2, 3):
+        n = x.shape[dim]
+        index = [1, *range(n), n - 2] if n > 1 else [0, 0, 0]
+        x = x.index_select(dim, torch.tensor(index, device=x.device))
+    return x
+
+
+def _box_mean3(x):
+    """The mean of every 3x3 window of x (B, C, H, W) -> (B, C, H - 2, W - 2), as avg_pool2d(x, 3, 1)
+    computes it (written with slices so that C = 0 works too)."""
+    H, W = x.shape[2] - 2, x.shape[3] - 2
+    return sum(x[:, :, i:i + H, j:j + W] for i in range(3) for j in range(3)) / 9
+
+
+def ssim(x, y):
+    """SSIM map over 3x3 windows (mean of the reflection-padded planes), clamped to [0, 1]."""
+    x, y = _reflect_pad1(x), _reflect_pad1(y)
+    mu_x, mu_y = _box_mean3(x), _box_mean3(y)
+    sigma_x = _box_mean3(x * x) - mu_x ** 2
+    sigma_y = _box_mean3(y * y) - mu_y ** 2
+    sigma_xy = _box_mean3(x * y) - mu_x * mu_y
+    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    denominator = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return (numerator / denominator).clamp(0, 1)
+
+
+def structural_cost(image, synthesized, beta=0.85):
+    """Reference of epc_ops.structural_cost: (B, 1, H, W) mean over channels of
+    (1 - beta) |image - synthesized| + beta (1 - SSIM) / 2 (NaN for C = 0, as a mean over nothing)."""
+    l1 = (1 - beta) * (image - synthesized).abs()
+    if image.shape[2] == 0 or image.shape[3] == 0:
+        return l1.mean(1, keepdim=True)   # empty, still in the graph
+    return (l1 + beta * (1 - ssim(image, synthesized)) / 2).mean(1, keepdim=True)

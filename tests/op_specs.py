@@ -1,5 +1,5 @@
 """One description per operator, so the generic tests (agreement with the
-reference, gradcheck, opcheck, determinism, fuzzing) run over all four."""
+reference, gradcheck, opcheck, determinism, fuzzing) run over all of them."""
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -63,6 +63,10 @@ def _cost_inputs(B, C, H, W, dtype):
     return [torch.randn(B, C, H, W, dtype=dtype), torch.randn(B, C, H, W, dtype=dtype)]
 
 
+def _image_pair(B, C, H, W, dtype):
+    return [torch.rand(B, C, H, W, dtype=dtype), torch.rand(B, C, H, W, dtype=dtype)]
+
+
 def _rigid_inputs(B, C, H, W, dtype):
     depth = 1 + 2 * torch.rand(B, 1, H, W, dtype=dtype)
     return [depth, camera(B, H, W, dtype), small_motion(B, dtype)]
@@ -82,6 +86,8 @@ SPECS = [
            _cost_inputs, extra=(5,)),
     OpSpec("rigid_flow", epc_ops.rigid_flow, reference.rigid_flow, torch.ops.epc.rigid_flow.default,
            _rigid_inputs, extra=(), differentiable=(0, 1, 2), op_extra=(reference.MIN_PROJECTED_DEPTH,)),
+    OpSpec("structural_cost", epc_ops.structural_cost, reference.structural_cost,
+           torch.ops.epc.structural_cost.default, _image_pair, extra=(0.85,)),
 ]
 SPEC_IDS = [s.name for s in SPECS]
 

@@ -35,6 +35,10 @@ CASES = [
     (lambda: epc_ops.rigid_flow(depth, K, T[:, :, :3]), ValueError, ["'T'", "(B, 3, 4) or (B, 4, 4)"]),
     (lambda: epc_ops.rigid_flow(depth, K, T[0]), ValueError, ["'T'"]),
     (lambda: epc_ops.rigid_flow(depth, K.double(), T), TypeError, ["'depth'", "'K'", "same dtype"]),
+    (lambda: epc_ops.structural_cost(x[0], x[0]), ValueError, ["'image'", "(B, C, H, W)"]),
+    (lambda: epc_ops.structural_cost(x, x[:, :2]), ValueError, ["'image'", "'synthesized'", "same shape"]),
+    (lambda: epc_ops.structural_cost(x, x.double()), TypeError, ["'image'", "'synthesized'", "same dtype"]),
+    (lambda: epc_ops.structural_cost(x, x, "0.85"), TypeError, ["'beta'", "float"]),
 ]
 
 
@@ -57,6 +61,9 @@ RAW_CASES = [
     (lambda: torch.ops.epc.rigid_flow(depth, K, T[:, :2], 1e-3), ["'T'"]),
     (lambda: torch.ops.epc.warp_backward(x[:1], x, flow, "zeros", True, True), ["'grad_y'"]),
     (lambda: torch.ops.epc.cost_volume_backward(x, x, x, 4, True, True), ["'grad_out'"]),
+    (lambda: torch.ops.epc.structural_cost(x, x[:1], 0.85), ["'synthesized'", "shape"]),
+    (lambda: torch.ops.epc.structural_cost(x.int(), x.int(), 0.85), ["'image'", "float32 or float64"]),
+    (lambda: torch.ops.epc.structural_cost_backward(x, x, x, 0.85, True, True), ["'grad'"]),
 ]
 
 

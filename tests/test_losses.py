@@ -1,7 +1,9 @@
 import pytest
 import torch
+import torch.nn.functional as F
 
 import epc_ops
+from epc_ops import reference
 from epc import losses
 from epc.geometry import pose_vec_to_mat
 from epc.hmp import parse_motion
@@ -19,19 +21,25 @@ def textured(B=1, H=16, W=24, dtype=torch.float64):
 
 def test_ssim_and_structural_cost():
     x = torch.rand(2, 3, 10, 12, dtype=torch.float64)
-    torch.testing.assert_close(losses.ssim(x, x), torch.ones(2, 3, 10, 12, dtype=torch.float64))
+    torch.testing.assert_close(reference.ssim(x, x), torch.ones(2, 3, 10, 12, dtype=torch.float64))
     assert losses.structural_cost(x, x).abs().max() < 1e-12
     y = x + 0.1 * torch.randn_like(x)
     assert losses.structural_cost(x, y).min() > 0
 
 
-def test_box_mean_is_avg_pool_3x3_in_value_and_gradient():
-    x = torch.rand(2, 5, 9, 13, dtype=torch.float64, requires_grad=True)
-    g = torch.randn(2, 5, 7, 11, dtype=torch.float64)
-    ours, = torch.autograd.grad(losses.box_mean3(x), x, g)
-    ref, = torch.autograd.grad(torch.nn.functional.avg_pool2d(x, 3, 1), x, g)
-    torch.testing.assert_close(losses.box_mean3(x), torch.nn.functional.avg_pool2d(x, 3, 1))
-    torch.testing.assert_close(ours, ref)
+def test_ssim_reference_is_the_avg_pool_formula_with_reflection_padding():
+    # The reference's slices and index padding are the textbook F.pad + avg_pool2d SSIM.
+    x = torch.rand(2, 3, 9, 13, dtype=torch.float64)
+    y = (x + 0.2 * torch.randn_like(x)).clamp(0, 1)
+    xp, yp = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(xp, 3, 1), F.avg_pool2d(yp, 3, 1)
+    sx, sy = F.avg_pool2d(xp * xp, 3, 1) - mu_x ** 2, F.avg_pool2d(yp * yp, 3, 1) - mu_y ** 2
+    sxy = F.avg_pool2d(xp * yp, 3, 1) - mu_x * mu_y
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    expected = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2) / ((mu_x ** 2 + mu_y ** 2 + c1) * (sx + sy + c2))).clamp(0, 1)
+    torch.testing.assert_close(reference.ssim(x, y), expected)
+    torch.testing.assert_close(losses.structural_cost(x, y),
+                               (0.15 * (x - y).abs() + 0.85 * (1 - expected) / 2).mean(1, keepdim=True))
 
 
 def test_view_synthesis_is_zero_for_perfect_synthesis_and_respects_the_mask():
@@ -240,3 +248,13 @@ def test_stereo_terms_vanish_for_a_perfect_stereo_pair():
     assert terms["cvs"] < 0.02
     wrong = losses.stereo_terms(left, right, torch.full_like(disparities, 1 / (2 * Z)), K, baseline)
     assert wrong["cvs"] > 2 * terms["cvs"] + 0.02
+
+
+@pytest.mark.parametrize("size", [(16, 24), (18, 26), (9, 13)], ids=str)
+def test_pyramid_is_area_interpolation(size):
+    # Sides divisible by 2^s take avg_pool2d, the others F.interpolate: the same numbers either way.
+    image = torch.rand(2, 3, *size)
+    H, W = size
+    for s, level in enumerate(losses._pyramid(image, 4)):
+        expected = image if s == 0 else torch.nn.functional.interpolate(image, size=(H >> s, W >> s), mode="area")
+        torch.testing.assert_close(level, expected, rtol=0, atol=1e-6)

@@ -312,6 +312,23 @@ def test_non_finite_gradients_stop_fp32_and_are_skipped_in_bf16(monkeypatch, tmp
     assert all(torch.isfinite(v.float()).all() for v in state["networks"]["depth"].values())
 
 
+def test_non_finite_gradients_names_each_bad_parameter_and_changes_no_gradient():
+    nets = {"a": torch.nn.Linear(3, 4), "b": torch.nn.Conv2d(2, 2, 3)}
+    for net in nets.values():
+        for p in net.parameters():
+            p.grad = torch.randn_like(p)
+    nets["a"].bias.grad[0] = 1e-45         # a denormal and a huge value survive the fused check's x1
+    nets["b"].weight.grad[0, 0, 0, 0] = 3e38
+    before = {k: [p.grad.clone() for p in v.parameters()] for k, v in nets.items()}
+    assert train_module.non_finite_gradients(nets, ["a", "b"]) == []
+    for k, net in nets.items():
+        assert all(torch.equal(p.grad, q) for p, q in zip(net.parameters(), before[k]))
+    nets["a"].weight.grad[1, 2] = float("nan")
+    nets["b"].bias.grad[1] = -float("inf")
+    assert train_module.non_finite_gradients(nets, ["a", "b"]) == ["a.weight", "b.bias"]
+    assert train_module.non_finite_gradients(nets, ["b"]) == ["b.bias"]
+
+
 @pytest.fixture(scope="module")
 def tiny_train_set():
     return train_module.build_datasets(tiny_config())[0]

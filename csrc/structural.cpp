@@ -1,0 +1,276 @@
+// Structural matching cost of EPC++ (method.md, "Losses"), per pixel:
+//   s = mean_c [(1 - beta) |x - y| + beta (1 - clamp(SSIM(x, y), 0, 1)) / 2]
+// with SSIM over 3x3 windows of the reflection-padded planes (C1 = 0.01^2,
+// C2 = 0.03^2). One pass replaces the ~40 elementwise tensors of the PyTorch
+// formula (epc_ops.reference.structural_cost), which were a third of a stage-1
+// training step.
+//
+// Each (b, c) plane is one thread's work (deterministic for any thread count).
+// Window sums are separable: 3-sums along each padded row, then 3-sums of rows.
+// The backward writes, per window, the derivative of its SSIM with respect to
+// its five statistics (means, second moments, cross moment), sums those over
+// the windows that hold each padded pixel (a zero-padded 3x3 box sum) and
+// folds the padded pixels back onto the ones they reflect.
+#include "common.h"
+
+#include <vector>
+
+namespace epc {
+namespace {
+
+constexpr double kC1 = 0.01 * 0.01;
+constexpr double kC2 = 0.03 * 0.03;
+
+// Index of padded position k - 1 (k in [0, n + 2)) in a plane axis of n >= 1
+// entries: reflection without repeating the edge, the only entry when n == 1.
+inline int64_t reflect(int64_t k, int64_t n) {
+  if (n == 1) return 0;
+  const int64_t i = k - 1;
+  return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i);
+}
+
+// Per output pixel of one plane: the window means of x, y, x^2, y^2, xy.
+template <typename T>
+struct WindowStats {
+  std::vector<T> mx, my, xx, yy, xy;
+};
+
+template <typename T>
+void window_stats(const T* x, const T* y, int64_t H, int64_t W, WindowStats<T>& s) {
+  const int64_t n = H * W, Wp = W + 2;
+  for (auto* v : {&s.mx, &s.my, &s.xx, &s.yy, &s.xy}) v->resize(n);
+  std::vector<int64_t> cols(Wp);
+  for (int64_t k = 0; k < Wp; ++k) cols[k] = reflect(k, W);
+  // Row 3-sums of the five quantities for each padded row, then 3-sums of those rows.
+  std::vector<T> h(5 * (H + 2) * W), px(Wp), py(Wp);
+  for (int64_t k = 0; k < H + 2; ++k) {
+    const T* xr = x + reflect(k, H) * W;
+    const T* yr = y + reflect(k, H) * W;
+    for (int64_t j = 0; j < Wp; ++j) px[j] = xr[cols[j]], py[j] = yr[cols[j]];
+    T* hx = &h[(0 * (H + 2) + k) * W];
+    T* hy = &h[(1 * (H + 2) + k) * W];
+    T* hxx = &h[(2 * (H + 2) + k) * W];
+    T* hyy = &h[(3 * (H + 2) + k) * W];
+    T* hxy = &h[(4 * (H + 2) + k) * W];
+    for (int64_t j = 0; j < W; ++j) {
+      const T a0 = px[j], a1 = px[j + 1], a2 = px[j + 2];
+      const T b0 = py[j], b1 = py[j + 1], b2 = py[j + 2];
+      hx[j] = a0 + a1 + a2;
+      hy[j] = b0 + b1 + b2;
+      hxx[j] = a0 * a0 + a1 * a1 + a2 * a2;
+      hyy[j] = b0 * b0 + b1 * b1 + b2 * b2;
+      hxy[j] = a0 * b0 + a1 * b1 + a2 * b2;
+    }
+  }
+  std::vector<T>* outs[5] = {&s.mx, &s.my, &s.xx, &s.yy, &s.xy};
+  const T ninth = T(1) / T(9);
+  for (int q = 0; q < 5; ++q) {
+    const T* hq = &h[q * (H + 2) * W];
+    T* out = outs[q]->data();
+    for (int64_t i = 0; i < H; ++i)
+      for (int64_t j = 0; j < W; ++j)
+        out[i * W + j] = (hq[i * W + j] + hq[(i + 1) * W + j] + hq[(i + 2) * W + j]) * ninth;
+  }
+}
+
+// SSIM of one window and its parts (the backward needs them).
+template <typename T>
+struct Ssim {
+  T n1, n2, d1, d2, value;
+};
+
+template <typename T>
+inline Ssim<T> ssim_of(T mx, T my, T xx, T yy, T xy) {
+  Ssim<T> s;
+  s.n1 = 2 * mx * my + T(kC1);
+  s.n2 = 2 * (xy - mx * my) + T(kC2);
+  s.d1 = mx * mx + my * my + T(kC1);
+  s.d2 = (xx - mx * mx) + (yy - my * my) + T(kC2);
+  s.value = s.n1 * s.n2 / (s.d1 * s.d2);
+  return s;
+}
+
+template <typename T>
+inline T clamp01(T v) {  // NaN stays NaN, as torch.clamp
+  return v < T(0) ? T(0) : (v > T(1) ? T(1) : v);
+}
+
+template <typename T>
+inline T sign_of(T v) {  // torch.sign: 0 at 0 and at NaN
+  return T((v > T(0)) - (v < T(0)));
+}
+
+void check_inputs(const at::Tensor& image, const at::Tensor& synthesized) {
+  check_float_cpu(image, "image");
+  check_rank(image, 4, "image", "(B, C, H, W)");
+  check_float_cpu(synthesized, "synthesized");
+  TORCH_CHECK(synthesized.sizes() == image.sizes(),
+              "epc: argument 'synthesized' must have the shape of 'image' ", image.sizes(),
+              ", got ", synthesized.sizes());
+  check_same_dtype(image, "image", synthesized, "synthesized");
+}
+
+at::Tensor structural_cost(const at::Tensor& image_in, const at::Tensor& synthesized_in,
+                           double beta) {
+  check_inputs(image_in, synthesized_in);
+  const at::Tensor x = image_in.contiguous(), y = synthesized_in.contiguous();
+  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  at::Tensor out = at::empty({B, 1, H, W}, x.options());
+  if (out.numel() == 0) return out;
+  at::Tensor per_channel = at::empty({B, C, H, W}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::structural_cost", [&] {
+    using T = scalar_t;
+    const T* xp = x.data_ptr<T>();
+    const T* yp = y.data_ptr<T>();
+    T* cp = per_channel.data_ptr<T>();
+    const T l1_weight = T(1 - beta), ssim_weight = T(beta / 2);
+    at::parallel_for(0, B * C, 1, [&](int64_t begin, int64_t end) {
+      WindowStats<T> s;
+      for (int64_t plane = begin; plane < end; ++plane) {
+        const int64_t offset = plane * H * W;
+        window_stats(xp + offset, yp + offset, H, W, s);
+        for (int64_t p = 0; p < H * W; ++p) {
+          const T ssim = clamp01(ssim_of(s.mx[p], s.my[p], s.xx[p], s.yy[p], s.xy[p]).value);
+          cp[offset + p] = l1_weight * std::abs(xp[offset + p] - yp[offset + p]) +
+                           ssim_weight * (T(1) - ssim);
+        }
+      }
+    });
+    // Mean over channels, in channel order.
+    T* op = out.data_ptr<T>();
+    at::parallel_for(0, B * H * W, 4096, [&](int64_t begin, int64_t end) {
+      for (int64_t k = begin; k < end; ++k) {
+        const int64_t b = k / (H * W), p = k % (H * W);
+        T sum = 0;
+        for (int64_t c = 0; c < C; ++c) sum += cp[(b * C + c) * H * W + p];
+        op[k] = sum / T(C);
+      }
+    });
+  });
+  return out;
+}
+
+// Zero-padded 3x3 box sum of `plane` (H, W) at every padded position (H + 2, W + 2):
+// out(r, c) = sum of plane(i, j) over i in [r - 2, r], j in [c - 2, c] inside the plane,
+// i.e. over the windows (by their output pixel) that contain padded pixel (r, c).
+// `rows` holds the row sums with two zero rows above and below.
+template <typename T>
+void full_box_sum(const T* plane, int64_t H, int64_t W, std::vector<T>& rows, std::vector<T>& line,
+                  std::vector<T>& out) {
+  const int64_t Wp = W + 2;
+  rows.assign((H + 4) * Wp, T(0));
+  line.assign(W + 4, T(0));
+  for (int64_t i = 0; i < H; ++i) {
+    std::copy(plane + i * W, plane + (i + 1) * W, line.begin() + 2);
+    T* row = &rows[(i + 2) * Wp];
+    for (int64_t c = 0; c < Wp; ++c) row[c] = line[c] + line[c + 1] + line[c + 2];
+  }
+  out.resize((H + 2) * Wp);
+  for (int64_t r = 0; r < H + 2; ++r) {
+    const T* a = &rows[r * Wp];
+    const T* b = a + Wp;
+    const T* c = b + Wp;
+    T* o = &out[r * Wp];
+    for (int64_t k = 0; k < Wp; ++k) o[k] = a[k] + b[k] + c[k];
+  }
+}
+
+// Adds each padded position's value to the plane pixel it reflects: (H + 2, W + 2) -> (H, W).
+// Only the first and last padded row and column land elsewhere than one step up-left.
+template <typename T>
+void fold_padding(const std::vector<T>& padded, int64_t H, int64_t W, std::vector<T>& cols,
+                  std::vector<T>& out) {
+  const int64_t Wp = W + 2;
+  cols.resize((H + 2) * W);
+  for (int64_t r = 0; r < H + 2; ++r) {
+    const T* p = &padded[r * Wp];
+    T* o = &cols[r * W];
+    std::copy(p + 1, p + 1 + W, o);
+    o[reflect(0, W)] += p[0];
+    o[reflect(W + 1, W)] += p[W + 1];
+  }
+  out.assign(cols.begin() + W, cols.begin() + (H + 1) * W);
+  const T* first = &cols[0];
+  const T* last = &cols[(H + 1) * W];
+  T* top = &out[reflect(0, H) * W];
+  T* bottom = &out[reflect(H + 1, H) * W];
+  for (int64_t j = 0; j < W; ++j) top[j] += first[j];
+  for (int64_t j = 0; j < W; ++j) bottom[j] += last[j];
+}
+
+std::tuple<at::Tensor, at::Tensor> structural_cost_backward(
+    const at::Tensor& grad_in, const at::Tensor& image_in, const at::Tensor& synthesized_in,
+    double beta, bool need_image, bool need_synthesized) {
+  check_inputs(image_in, synthesized_in);
+  const at::Tensor x = image_in.contiguous(), y = synthesized_in.contiguous();
+  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  check_grad(grad_in, {B, 1, H, W}, "grad");
+  check_same_dtype(grad_in, "grad", image_in, "image");
+  const at::Tensor grad = grad_in.contiguous();
+  at::Tensor grad_x = need_image ? at::empty_like(x) : no_grad_placeholder(x);
+  at::Tensor grad_y = need_synthesized ? at::empty_like(y) : no_grad_placeholder(y);
+  if (B * C * H * W == 0 || !(need_image || need_synthesized)) return {grad_x, grad_y};
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::structural_cost_backward", [&] {
+    using T = scalar_t;
+    const T* xp = x.data_ptr<T>();
+    const T* yp = y.data_ptr<T>();
+    const T* gp = grad.data_ptr<T>();
+    T* gxp = need_image ? grad_x.data_ptr<T>() : nullptr;
+    T* gyp = need_synthesized ? grad_y.data_ptr<T>() : nullptr;
+    const T l1_weight = T((1 - beta) / C), ssim_weight = T(-beta / (2 * C));
+    const T ninth = T(1) / T(9);
+    at::parallel_for(0, B * C, 1, [&](int64_t begin, int64_t end) {
+      WindowStats<T> s;
+      const int64_t n = H * W;
+      // Per window: dS/dmean_x, dS/dmean_y, dS/d(second moment) (the same for x^2 and y^2),
+      // dS/d(cross moment), each times the window's output gradient and 1/9.
+      std::vector<T> dmx(n), dmy(n), dsq(n), dxy(n), rows, line, boxed, cols;
+      std::vector<T> f_mx, f_my, f_sq, f_xy;
+      for (int64_t plane = begin; plane < end; ++plane) {
+        const int64_t b = plane / C, offset = plane * n;
+        const T* xs = xp + offset;
+        const T* ys = yp + offset;
+        const T* g = gp + b * n;
+        window_stats(xs, ys, H, W, s);
+        for (int64_t p = 0; p < n; ++p) {
+          const T mx = s.mx[p], my = s.my[p];
+          const Ssim<T> w = ssim_of(mx, my, s.xx[p], s.yy[p], s.xy[p]);
+          // The clamp passes the gradient on [0, 1] (as torch.clamp), nothing elsewhere or at NaN.
+          if (!(w.value >= T(0) && w.value <= T(1))) {
+            dmx[p] = dmy[p] = dsq[p] = dxy[p] = T(0);
+            continue;
+          }
+          const T scale = g[p] * ssim_weight * ninth / (w.d1 * w.d2);
+          const T dn = w.n2 - w.n1, dd = w.d2 - w.d1;
+          dmx[p] = scale * 2 * (my * dn - w.value * mx * dd);
+          dmy[p] = scale * 2 * (mx * dn - w.value * my * dd);
+          dsq[p] = scale * 2 * (-w.value * w.d1);   // d/dx_q of x_q^2 is 2 x_q
+          dxy[p] = scale * 2 * w.n1;
+        }
+        // Sum over the windows holding each padded pixel, fold onto the plane.
+        const std::pair<std::vector<T>*, std::vector<T>*> parts[4] = {
+            {&dmx, &f_mx}, {&dmy, &f_my}, {&dsq, &f_sq}, {&dxy, &f_xy}};
+        for (const auto& part : parts) {
+          full_box_sum(part.first->data(), H, W, rows, line, boxed);
+          fold_padding(boxed, H, W, cols, *part.second);
+        }
+        for (int64_t p = 0; p < n; ++p) {
+          const T xv = xs[p], yv = ys[p];
+          const T l1 = g[p] * l1_weight * sign_of(xv - yv);
+          if (gxp) gxp[offset + p] = f_mx[p] + xv * f_sq[p] + yv * f_xy[p] + l1;
+          if (gyp) gyp[offset + p] = f_my[p] + yv * f_sq[p] + xv * f_xy[p] - l1;
+        }
+      }
+    });
+  });
+  return {grad_x, grad_y};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(epc, CPU, m) {
+  m.impl("structural_cost", &structural_cost);
+  m.impl("structural_cost_backward", &structural_cost_backward);
+}
+
+}  // namespace epc
