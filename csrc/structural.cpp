@@ -2,8 +2,10 @@
 //   s = mean_c [(1 - beta) |x - y| + beta (1 - clamp(SSIM(x, y), 0, 1)) / 2]
 // with SSIM over 3x3 windows of the reflection-padded planes (C1 = 0.01^2,
 // C2 = 0.03^2). One pass replaces the ~40 elementwise tensors of the PyTorch
-// formula (epc_ops.reference.structural_cost), which were a third of a stage-1
-// training step.
+// formula (epc_ops.reference.structural_cost), which were about a third of a
+// default-run stage-1 training step (73 of ~250 ms). Float32 planes come in and go out
+// in float32, with the arithmetic in double (a nearly flat window's variance is a
+// difference of nearly equal moments).
 //
 // Each (b, c) plane is one thread's work (deterministic for any thread count).
 // Window sums are separable: 3-sums along each padded row, then 3-sums of rows.
@@ -21,8 +23,9 @@ namespace {
 constexpr double kC1 = 0.01 * 0.01;
 constexpr double kC2 = 0.03 * 0.03;
 
-// Index of padded position k - 1 (k in [0, n + 2)) in a plane axis of n >= 1
-// entries: reflection without repeating the edge, the only entry when n == 1.
+// The plane index that padded position k (k in [0, n + 2), padding 1 on each side)
+// shows, on an axis of n >= 1 entries: reflection without repeating the edge
+// (F.pad's "reflect"), the only entry when n == 1.
 inline int64_t reflect(int64_t k, int64_t n) {
   if (n == 1) return 0;
   const int64_t i = k - 1;
@@ -35,26 +38,27 @@ struct WindowStats {
   std::vector<T> mx, my, xx, yy, xy;
 };
 
-template <typename T>
-void window_stats(const T* x, const T* y, int64_t H, int64_t W, WindowStats<T>& s) {
+// A: the arithmetic type (double in both passes, float32 planes too: see the backward).
+template <typename T, typename A>
+void window_stats(const T* x, const T* y, int64_t H, int64_t W, WindowStats<A>& s) {
   const int64_t n = H * W, Wp = W + 2;
   for (auto* v : {&s.mx, &s.my, &s.xx, &s.yy, &s.xy}) v->resize(n);
   std::vector<int64_t> cols(Wp);
   for (int64_t k = 0; k < Wp; ++k) cols[k] = reflect(k, W);
   // Row 3-sums of the five quantities for each padded row, then 3-sums of those rows.
-  std::vector<T> h(5 * (H + 2) * W), px(Wp), py(Wp);
+  std::vector<A> h(5 * (H + 2) * W), px(Wp), py(Wp);
   for (int64_t k = 0; k < H + 2; ++k) {
     const T* xr = x + reflect(k, H) * W;
     const T* yr = y + reflect(k, H) * W;
     for (int64_t j = 0; j < Wp; ++j) px[j] = xr[cols[j]], py[j] = yr[cols[j]];
-    T* hx = &h[(0 * (H + 2) + k) * W];
-    T* hy = &h[(1 * (H + 2) + k) * W];
-    T* hxx = &h[(2 * (H + 2) + k) * W];
-    T* hyy = &h[(3 * (H + 2) + k) * W];
-    T* hxy = &h[(4 * (H + 2) + k) * W];
+    A* hx = &h[(0 * (H + 2) + k) * W];
+    A* hy = &h[(1 * (H + 2) + k) * W];
+    A* hxx = &h[(2 * (H + 2) + k) * W];
+    A* hyy = &h[(3 * (H + 2) + k) * W];
+    A* hxy = &h[(4 * (H + 2) + k) * W];
     for (int64_t j = 0; j < W; ++j) {
-      const T a0 = px[j], a1 = px[j + 1], a2 = px[j + 2];
-      const T b0 = py[j], b1 = py[j + 1], b2 = py[j + 2];
+      const A a0 = px[j], a1 = px[j + 1], a2 = px[j + 2];
+      const A b0 = py[j], b1 = py[j + 1], b2 = py[j + 2];
       hx[j] = a0 + a1 + a2;
       hy[j] = b0 + b1 + b2;
       hxx[j] = a0 * a0 + a1 * a1 + a2 * a2;
@@ -62,11 +66,11 @@ void window_stats(const T* x, const T* y, int64_t H, int64_t W, WindowStats<T>& 
       hxy[j] = a0 * b0 + a1 * b1 + a2 * b2;
     }
   }
-  std::vector<T>* outs[5] = {&s.mx, &s.my, &s.xx, &s.yy, &s.xy};
-  const T ninth = T(1) / T(9);
+  std::vector<A>* outs[5] = {&s.mx, &s.my, &s.xx, &s.yy, &s.xy};
+  const A ninth = A(1) / A(9);
   for (int q = 0; q < 5; ++q) {
-    const T* hq = &h[q * (H + 2) * W];
-    T* out = outs[q]->data();
+    const A* hq = &h[q * (H + 2) * W];
+    A* out = outs[q]->data();
     for (int64_t i = 0; i < H; ++i)
       for (int64_t j = 0; j < W; ++j)
         out[i * W + j] = (hq[i * W + j] + hq[(i + 1) * W + j] + hq[(i + 2) * W + j]) * ninth;
@@ -123,16 +127,17 @@ at::Tensor structural_cost(const at::Tensor& image_in, const at::Tensor& synthes
     const T* xp = x.data_ptr<T>();
     const T* yp = y.data_ptr<T>();
     T* cp = per_channel.data_ptr<T>();
-    const T l1_weight = T(1 - beta), ssim_weight = T(beta / 2);
+    using A = double;   // as the backward (see there)
+    const A l1_weight = 1 - beta, ssim_weight = beta / 2;
     at::parallel_for(0, B * C, 1, [&](int64_t begin, int64_t end) {
-      WindowStats<T> s;
+      WindowStats<A> s;
       for (int64_t plane = begin; plane < end; ++plane) {
         const int64_t offset = plane * H * W;
         window_stats(xp + offset, yp + offset, H, W, s);
         for (int64_t p = 0; p < H * W; ++p) {
-          const T ssim = clamp01(ssim_of(s.mx[p], s.my[p], s.xx[p], s.yy[p], s.xy[p]).value);
-          cp[offset + p] = l1_weight * std::abs(xp[offset + p] - yp[offset + p]) +
-                           ssim_weight * (T(1) - ssim);
+          const A ssim = clamp01(ssim_of(s.mx[p], s.my[p], s.xx[p], s.yy[p], s.xy[p]).value);
+          cp[offset + p] = T(l1_weight * std::abs(A(xp[offset + p]) - A(yp[offset + p])) +
+                             ssim_weight * (A(1) - ssim));
         }
       }
     });
@@ -212,20 +217,25 @@ std::tuple<at::Tensor, at::Tensor> structural_cost_backward(
   if (B * C * H * W == 0 || !(need_image || need_synthesized)) return {grad_x, grad_y};
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::structural_cost_backward", [&] {
     using T = scalar_t;
+    // double even for float32 planes: a nearly flat window's variance is a difference of nearly
+    // equal moments and its gradient a difference of nearly equal terms (a 1x1 plane is one
+    // pixel nine times). In float32 arithmetic these missed the float64 reference by up to 3e-4
+    // relative where the float32 PyTorch formula did not; in double, by 3e-8.
+    using A = double;
     const T* xp = x.data_ptr<T>();
     const T* yp = y.data_ptr<T>();
     const T* gp = grad.data_ptr<T>();
     T* gxp = need_image ? grad_x.data_ptr<T>() : nullptr;
     T* gyp = need_synthesized ? grad_y.data_ptr<T>() : nullptr;
-    const T l1_weight = T((1 - beta) / C), ssim_weight = T(-beta / (2 * C));
-    const T ninth = T(1) / T(9);
+    const A l1_weight = (1 - beta) / C, ssim_weight = -beta / (2 * C);
+    const A ninth = A(1) / A(9);
     at::parallel_for(0, B * C, 1, [&](int64_t begin, int64_t end) {
-      WindowStats<T> s;
+      WindowStats<A> s;
       const int64_t n = H * W;
       // Per window: dS/dmean_x, dS/dmean_y, dS/d(second moment) (the same for x^2 and y^2),
       // dS/d(cross moment), each times the window's output gradient and 1/9.
-      std::vector<T> dmx(n), dmy(n), dsq(n), dxy(n), rows, line, boxed, cols;
-      std::vector<T> f_mx, f_my, f_sq, f_xy;
+      std::vector<A> dmx(n), dmy(n), dsq(n), dxy(n), rows, line, boxed, cols;
+      std::vector<A> f_mx, f_my, f_sq, f_xy;
       for (int64_t plane = begin; plane < end; ++plane) {
         const int64_t b = plane / C, offset = plane * n;
         const T* xs = xp + offset;
@@ -233,32 +243,32 @@ std::tuple<at::Tensor, at::Tensor> structural_cost_backward(
         const T* g = gp + b * n;
         window_stats(xs, ys, H, W, s);
         for (int64_t p = 0; p < n; ++p) {
-          const T mx = s.mx[p], my = s.my[p];
-          const Ssim<T> w = ssim_of(mx, my, s.xx[p], s.yy[p], s.xy[p]);
+          const A mx = s.mx[p], my = s.my[p];
+          const Ssim<A> w = ssim_of(mx, my, s.xx[p], s.yy[p], s.xy[p]);
           // The clamp passes the gradient on [0, 1] (as torch.clamp), nothing elsewhere or at NaN.
-          if (!(w.value >= T(0) && w.value <= T(1))) {
-            dmx[p] = dmy[p] = dsq[p] = dxy[p] = T(0);
+          if (!(w.value >= A(0) && w.value <= A(1))) {
+            dmx[p] = dmy[p] = dsq[p] = dxy[p] = A(0);
             continue;
           }
-          const T scale = g[p] * ssim_weight * ninth / (w.d1 * w.d2);
-          const T dn = w.n2 - w.n1, dd = w.d2 - w.d1;
+          const A scale = A(g[p]) * ssim_weight * ninth / (w.d1 * w.d2);
+          const A dn = w.n2 - w.n1, dd = w.d2 - w.d1;
           dmx[p] = scale * 2 * (my * dn - w.value * mx * dd);
           dmy[p] = scale * 2 * (mx * dn - w.value * my * dd);
           dsq[p] = scale * 2 * (-w.value * w.d1);   // d/dx_q of x_q^2 is 2 x_q
           dxy[p] = scale * 2 * w.n1;
         }
         // Sum over the windows holding each padded pixel, fold onto the plane.
-        const std::pair<std::vector<T>*, std::vector<T>*> parts[4] = {
+        const std::pair<std::vector<A>*, std::vector<A>*> parts[4] = {
             {&dmx, &f_mx}, {&dmy, &f_my}, {&dsq, &f_sq}, {&dxy, &f_xy}};
         for (const auto& part : parts) {
           full_box_sum(part.first->data(), H, W, rows, line, boxed);
           fold_padding(boxed, H, W, cols, *part.second);
         }
         for (int64_t p = 0; p < n; ++p) {
-          const T xv = xs[p], yv = ys[p];
-          const T l1 = g[p] * l1_weight * sign_of(xv - yv);
-          if (gxp) gxp[offset + p] = f_mx[p] + xv * f_sq[p] + yv * f_xy[p] + l1;
-          if (gyp) gyp[offset + p] = f_my[p] + yv * f_sq[p] + xv * f_xy[p] - l1;
+          const A xv = xs[p], yv = ys[p];
+          const A l1 = A(g[p]) * l1_weight * sign_of(xv - yv);
+          if (gxp) gxp[offset + p] = T(f_mx[p] + xv * f_sq[p] + yv * f_xy[p] + l1);
+          if (gyp) gyp[offset + p] = T(f_my[p] + yv * f_sq[p] + xv * f_xy[p] - l1);
         }
       }
     });

@@ -38,8 +38,8 @@ EPS = 1e-7
 def structural_cost(image, synthesized, beta=BETA):
     """s(I, I^) = (1 - beta) |I - I^| + beta (1 - SSIM(I, I^)) / 2, mean over channels: (B, 1, H, W).
     SSIM over 3x3 windows (reflection padding, C1 = 0.01^2, C2 = 0.03^2, clamped to [0, 1]); one C++
-    operator, epc_ops.structural_cost (3.3x faster forward and backward than the PyTorch formula,
-    epc_ops.reference.structural_cost, at 64x192)."""
+    operator, epc_ops.structural_cost: forward+backward 2.6-5.8x monodepth2's PyTorch SSIM, and
+    accurate to float32 rounding where that formula is not (README, "Operators", "Benchmark")."""
     return epc_ops.structural_cost(image, synthesized, beta)
 
 

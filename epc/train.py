@@ -169,14 +169,16 @@ def non_finite_gradients(nets, trainable):
     The names are looked up only when it finds something."""
     named = [(f"{n}.{name}", p.grad) for n in trainable for name, p in nets[n].named_parameters()
              if p.grad is not None]
-    groups = {}
-    for _, g in named:
-        groups.setdefault((g.device, g.dtype), []).append(g)
-    found = False
-    for (device, _), grads in groups.items():
-        flag = torch.zeros((), device=device)
-        torch._amp_foreach_non_finite_check_and_unscale_(grads, flag, torch.ones((), device=device))
-        found |= bool(flag)
+    fused_check = getattr(torch, "_amp_foreach_non_finite_check_and_unscale_", None)   # private: torch is pinned
+    found = fused_check is None   # without it, every parameter is looked at
+    if fused_check is not None:
+        groups = {}
+        for _, g in named:
+            groups.setdefault((g.device, g.dtype), []).append(g)
+        for (device, _), grads in groups.items():
+            flag = torch.zeros((), device=device)
+            fused_check(grads, flag, torch.ones((), device=device))
+            found |= bool(flag)
     return [name for name, g in named if not torch.isfinite(g).all()] if found else []
 
 

@@ -1,9 +1,9 @@
 import pytest
 import torch
-import torch.nn.functional as F
 
 import epc_ops
 from epc_ops import reference
+from epc_ops.bench import monodepth2_structural_cost
 from epc import losses
 from epc.geometry import pose_vec_to_mat
 from epc.hmp import parse_motion
@@ -27,19 +27,13 @@ def test_ssim_and_structural_cost():
     assert losses.structural_cost(x, y).min() > 0
 
 
-def test_ssim_reference_is_the_avg_pool_formula_with_reflection_padding():
-    # The reference's slices and index padding are the textbook F.pad + avg_pool2d SSIM.
+def test_structural_cost_is_monodepth2s_formula():
+    # The operator and its reference against the textbook F.pad + avg_pool2d SSIM (the benchmark's peer).
     x = torch.rand(2, 3, 9, 13, dtype=torch.float64)
     y = (x + 0.2 * torch.randn_like(x)).clamp(0, 1)
-    xp, yp = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y = F.avg_pool2d(xp, 3, 1), F.avg_pool2d(yp, 3, 1)
-    sx, sy = F.avg_pool2d(xp * xp, 3, 1) - mu_x ** 2, F.avg_pool2d(yp * yp, 3, 1) - mu_y ** 2
-    sxy = F.avg_pool2d(xp * yp, 3, 1) - mu_x * mu_y
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    expected = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2) / ((mu_x ** 2 + mu_y ** 2 + c1) * (sx + sy + c2))).clamp(0, 1)
-    torch.testing.assert_close(reference.ssim(x, y), expected)
-    torch.testing.assert_close(losses.structural_cost(x, y),
-                               (0.15 * (x - y).abs() + 0.85 * (1 - expected) / 2).mean(1, keepdim=True))
+    expected = monodepth2_structural_cost(x, y)
+    torch.testing.assert_close(reference.structural_cost(x, y), expected)
+    torch.testing.assert_close(losses.structural_cost(x, y), expected)
 
 
 def test_view_synthesis_is_zero_for_perfect_synthesis_and_respects_the_mask():

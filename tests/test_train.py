@@ -312,7 +312,7 @@ def test_non_finite_gradients_stop_fp32_and_are_skipped_in_bf16(monkeypatch, tmp
     assert all(torch.isfinite(v.float()).all() for v in state["networks"]["depth"].values())
 
 
-def test_non_finite_gradients_names_each_bad_parameter_and_changes_no_gradient():
+def test_non_finite_gradients_names_each_bad_parameter_and_changes_no_gradient(monkeypatch):
     nets = {"a": torch.nn.Linear(3, 4), "b": torch.nn.Conv2d(2, 2, 3)}
     for net in nets.values():
         for p in net.parameters():
@@ -327,6 +327,9 @@ def test_non_finite_gradients_names_each_bad_parameter_and_changes_no_gradient()
     nets["b"].bias.grad[1] = -float("inf")
     assert train_module.non_finite_gradients(nets, ["a", "b"]) == ["a.weight", "b.bias"]
     assert train_module.non_finite_gradients(nets, ["b"]) == ["b.bias"]
+    # Without the fused pass (a torch that lacks the private function), the same answer.
+    monkeypatch.delattr(torch, "_amp_foreach_non_finite_check_and_unscale_")
+    assert train_module.non_finite_gradients(nets, ["a", "b"]) == ["a.weight", "b.bias"]
 
 
 @pytest.fixture(scope="module")
