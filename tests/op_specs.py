@@ -44,6 +44,7 @@ class OpSpec:
     extra: tuple = ()            # trailing non-tensor args
     differentiable: tuple = (0, 1)  # indices of tensor args with gradients
     op_extra: tuple = field(default=None)  # trailing args of the raw torch.ops call
+    max_magnitude: float = math.inf  # largest input scale the fuzz test tries (see structural_cost)
 
     def call(self, *tensors):
         return self.fn(*tensors, *self.extra)
@@ -86,8 +87,11 @@ SPECS = [
            _cost_inputs, extra=(5,)),
     OpSpec("rigid_flow", epc_ops.rigid_flow, reference.rigid_flow, torch.ops.epc.rigid_flow.default,
            _rigid_inputs, extra=(), differentiable=(0, 1, 2), op_extra=(reference.MIN_PROJECTED_DEPTH,)),
+    # SSIM's stabilisers C1, C2 are sized for images in [0, 1]: at 1e6 a flat window's variance is
+    # the difference of two 1e12 moments, which no implementation (the float64 reference included)
+    # computes to 1e-9, so the fuzz test stops at 40 (NaN and inf are still tried).
     OpSpec("structural_cost", epc_ops.structural_cost, reference.structural_cost,
-           torch.ops.epc.structural_cost.default, _image_pair, extra=(0.85,)),
+           torch.ops.epc.structural_cost.default, _image_pair, extra=(0.85,), max_magnitude=40.0),
 ]
 SPEC_IDS = [s.name for s in SPECS]
 

@@ -201,6 +201,7 @@ def test_fuzz_against_reference(spec, B, C, H, W, dtype, magnitude, specials, ta
     the reference wherever it is finite (and are finite there)."""
     generator = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
+    magnitude = min(magnitude, spec.max_magnitude)
     args = adversarial(spec, B, C, H, W, dtype, magnitude, specials, generator, target)
     # Image-like (B, *, H, W) inputs take any layout; K and T (B, 3|4, 4) keep their values
     # (the reference inverts K), so they are only re-ordered, sliced or batch-expanded.
