@@ -29,7 +29,7 @@ from .hmp import parse_motion
 # Named profiler ranges (``python -m epc.bench step`` reports them; next to free when not profiling).
 scope = torch.profiler.record_function
 
-BETA = 0.85                # weight of the SSIM part of the structural matching cost
+BETA = epc_ops.reference.SSIM_BETA   # weight of the SSIM part of the structural matching cost
 ALPHA_E = 10.0             # edge-aware smoothness sharpness
 FLOW_SMOOTHNESS_SCALE = 20.0
 EPS = 1e-7

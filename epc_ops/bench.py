@@ -49,7 +49,7 @@ def grid_sample_warp(x, flow, padding_mode="zeros"):
     return warped, valid
 
 
-def monodepth2_structural_cost(image, synthesized, beta=0.85):
+def monodepth2_structural_cost(image, synthesized, beta=reference.SSIM_BETA):
     """The usual PyTorch structural cost: monodepth2's SSIM (ReflectionPad2d(1), five AvgPool2d(3, 1)) and L1."""
     x, y = F.pad(image, (1, 1, 1, 1), mode="reflect"), F.pad(synthesized, (1, 1, 1, 1), mode="reflect")
     mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)

@@ -16,7 +16,7 @@ kernels are float32/float64), so the operators can sit inside CPU autocast.
 import torch
 
 from . import _checks, reference
-from .reference import MIN_PROJECTED_DEPTH
+from .reference import MIN_PROJECTED_DEPTH, SSIM_BETA
 
 _REDUCED = (torch.bfloat16, torch.float16)
 
@@ -378,7 +378,7 @@ torch.library.register_autograd("epc::structural_cost", _structural_cost_backwar
 _refuse_double_backward("epc::structural_cost_backward", "structural_cost")
 
 
-def structural_cost(image, synthesized, beta=0.85):
+def structural_cost(image, synthesized, beta=SSIM_BETA):
     """The structural matching cost of EPC++ per pixel, mean over channels:
     ``(1 - beta) |image - synthesized| + beta (1 - SSIM(image, synthesized)) / 2``.
 

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 MIN_PROJECTED_DEPTH = 1e-3  # SfMLearner's clamp of the projected z (points behind the camera)
 SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2   # SSIM's stabilisers for images in [0, 1] (method.md)
+SSIM_BETA = 0.85   # weight of the SSIM part of the structural matching cost (method.md)
 
 
 def _pixel_grid(H, W, like):
@@ -131,7 +132,7 @@ def ssim(x, y):
     return (numerator / denominator).clamp(0, 1)
 
 
-def structural_cost(image, synthesized, beta=0.85):
+def structural_cost(image, synthesized, beta=SSIM_BETA):
     """Reference of epc_ops.structural_cost: (B, 1, H, W) mean over channels of
     (1 - beta) |image - synthesized| + beta (1 - SSIM) / 2 (NaN for C = 0, as a mean over nothing)."""
     l1 = (1 - beta) * (image - synthesized).abs()
