@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 from typing import List, Optional
 
 STAGE_KINDS = ("depth_motion", "flow")
+KITTI_SPLITS = ("eigen_zhou", "all")
+PRESETS = ("default", "kitti-mono", "kitti-stereo")
 PRECISIONS = ("fp32", "bf16")
 MAX_PIXELS = 2**31 - 1   # the C++ operators index an image plane with 32-bit integers
 
@@ -18,7 +20,11 @@ MAX_PIXELS = 2**31 - 1   # the C++ operators index an image plane with 32-bit in
 class DataConfig:
     source: str = "synthetic"          # "synthetic" (built in) or "kitti" (KITTI raw, needs root)
     root: Optional[str] = None         # KITTI raw root for source = "kitti"
-    split_file: Optional[str] = None   # KITTI training split (list of frames)
+    # KITTI training frames: "eigen_zhou" = every frame of the drives outside the 28 Eigen test drives,
+    # SfMLearner's static frames removed (the paper's training set); "all" = every frame under root.
+    split: str = "eigen_zhou"
+    split_file: Optional[str] = None   # an explicit list of training frames instead (split then only filters it)
+    allow_test_drives: bool = False    # train on frames of the Eigen test drives (refused unless true)
     height: int = 64
     width: int = 192
     batch_size: int = 4
@@ -94,7 +100,8 @@ def preset(name):
     if name in ("kitti-mono", "kitti-stereo"):
         stereo = name == "kitti-stereo"
         data = DataConfig(source="kitti", height=256, width=832, batch_size=4, stereo=stereo, cache_dir=None)
-        model = ModelConfig(depth_width=1.0, motion_width=1.0, flow_width=1.0)
+        # The paper bounds disparity to (0, 0.3); the synthetic default keeps SfMLearner's 10 sigmoid + 0.01.
+        model = ModelConfig(depth_width=1.0, motion_width=1.0, flow_width=1.0, max_disp=0.3, min_disp=0.0)
         stages = algorithm1(145_000 if stereo else 180_000, 100_000, 10_000, 30_000, fc=0.02 if stereo else 0.005)
         if stereo:   # the paper's stereo depth stage: l_ds = 1.0, l_dvs = 2.5
             for s in stages:
@@ -102,7 +109,7 @@ def preset(name):
                     s.lambdas[0] = 2.5
         return TrainConfig(data=data, model=model, stages=stages, reprojection="inside_mean", checkpoint_every=2000,
                            log_every=50, image_every=1000)
-    raise ValueError(f"unknown preset {name!r}: choose from 'default', 'kitti-mono', 'kitti-stereo'")
+    raise ValueError(f"unknown preset {name!r}: choose from {', '.join(repr(p) for p in PRESETS)}")
 
 
 def to_dict(config):
@@ -306,6 +313,8 @@ def validate(config):
         raise ValueError(f"config: data.source must be 'synthetic' or 'kitti', got {d.source!r}")
     if d.source == "kitti" and not d.root:
         raise ValueError("config: data.source = 'kitti' needs --data-root (the KITTI raw folder)")
+    if d.split not in KITTI_SPLITS:
+        raise ValueError(f"config: data.split must be one of {KITTI_SPLITS}, got {d.split!r}")
     if d.source == "synthetic" and (d.train_sequences < 1 or d.test_sequences < 1 or d.frames_per_sequence < 5):
         raise ValueError("config: synthetic data needs train_sequences >= 1, test_sequences >= 1 and "
                          "frames_per_sequence >= 5 (5-frame odometry snippets)")

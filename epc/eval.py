@@ -213,7 +213,7 @@ def _hmp(nets, s, scale=None):
 
 
 def _ckpt_moving(args):
-    """stem, GT size -> (moving mask (H, W) bool, depth scale): HMP ||M_d|| > --threshold of frame t
+    """stem, GT size -> (moving mask (H, W) bool, depth scale): HMP ||M_d|| > --moving-threshold of frame t
     against t+1, depth and pose median-scaled to the depth of disp_occ_0 (f * 0.54 m / d) where there."""
     import cv2
 
@@ -233,7 +233,7 @@ def _ckpt_moving(args):
             if valid.any():
                 scale = float(np.median(gt[valid]) / np.median(resize_map(depth[0], (H0, W0))[valid]))
         parsed = _hmp(nets, s, scale)[2]
-        m = parsed.moving(args.threshold)[0, 0].numpy().astype(np.uint8)
+        m = parsed.moving(args.moving_threshold)[0, 0].numpy().astype(np.uint8)
         return cv2.resize(m, (W0, H0), interpolation=cv2.INTER_NEAREST) > 0, scale
     return predict
 
@@ -525,8 +525,9 @@ def run_segmentation(args):
              "confusion_matrix": cm.matrix.tolist()}
     if args.checkpoint:
         known = [k for k in scales if k is not None]
-        proto["moving"] = (f"HMP ||M_d|| > {args.threshold:g} (alpha_s = 0), frame t against t+1, nearest-"
+        proto["moving"] = (f"HMP ||M_d|| > {args.moving_threshold:g} (alpha_s = 0), frame t against t+1, nearest-"
                            "neighbour resize of the mask to the GT size")
+        proto["moving_threshold"] = args.moving_threshold
         proto["depth_scale"] = (f"per image: median of disp_occ_0 depth (f * {ev.KITTI_BASELINE} m / d) over the "
                                 f"network's ({len(known)} of {len(scales)} images)" if known else "")
         if len(known) < len(scales):
@@ -614,7 +615,7 @@ def run_synthetic(args):
     if not args.checkpoint:
         raise EvalInputError("synthetic: --checkpoint RUN_DIR (an epc.train run directory) is required")
     from epc.inference import Networks
-    from epc.synthetic_eval import baselines, evaluate_networks
+    from epc.synthetic_eval import PROTOCOL as SYNTHETIC_PROTOCOL, baselines, evaluate_networks
     from epc.train import build_datasets, load_run
 
     config, nets = load_run(args.checkpoint)
@@ -628,8 +629,7 @@ def run_synthetic(args):
     metrics.update({f"baseline.{task}.{k}": v for task, values in base.items() for k, v in values.items()})
     return {"task": "synthetic", "benchmark": "held-out synthetic worlds", "metrics": metrics,
             "counts": {"snippets": float(len(test_set)), "sequences": float(len(test_set.sequences))},
-            "protocol": {"depth": "median scaling, 1e-3 < gt < 80 m, no crop", "flow": "EPE pooled over pixels",
-                         "odometry": "5-frame ATE of chained poses", "segmentation": "||M_d|| > 0.5 m, pooled"}}
+            "protocol": dict(SYNTHETIC_PROTOCOL)}
 
 
 CHECKPOINT_TASKS = ("depth", "flow", "odometry", "segmentation", "sceneflow", "make3d", "synthetic")
@@ -699,9 +699,10 @@ def build_parser():
     s = add("segmentation", "moving-object segmentation on KITTI 2015 obj_map (2 classes, pooled confusion matrix)",
             "folder holding obj_map/*.png (or the PNGs themselves)",
             "folder of masks named like the GT: PNG (> 0 = moving) or .npy (> --threshold)")
-    s.add_argument("--threshold", type=float, default=0.5,
-                   help="threshold of .npy mask probabilities; --checkpoint: of the HMP ||M_d|| (metres where "
-                        "disp_occ_0 gives the scale)")
+    s.add_argument("--threshold", type=float, default=0.5, help="threshold of .npy mask probabilities (default 0.5)")
+    s.add_argument("--moving-threshold", type=float, default=ev.KITTI_MOVING_THRESHOLD,
+                   help="--checkpoint: the HMP's ||M_d|| above which a pixel is moving (default: the KITTI "
+                        f"protocol's {ev.KITTI_MOVING_THRESHOLD:g}, the paper's; metres where disp_occ_0 gives the scale)")
 
     add("sceneflow", "KITTI 2015 scene flow D1 / D2 / FL / SF (pooled, bg / fg / all)",
         "folder with disp_occ_0/, disp_occ_1/, flow_occ/ (obj_map/ optional); --checkpoint: also image_2/ "

@@ -766,6 +766,10 @@ def odometry_toolbox_eval(gt_poses, est_poses, frame_ids=None, align=None):
 # Moving-object segmentation.
 # ----------------------------------------------------------------------------------------------------
 
+# ||M_d|| above which the HMP marks a pixel as moving, one per protocol (docs/evaluation.md).
+KITTI_MOVING_THRESHOLD = 3.0       # the paper's M_d > 3; depth scaled to metres by disp_occ_0 where it exists
+SYNTHETIC_MOVING_THRESHOLD = 0.5   # metres per frame (the synthetic world's cars move 0.2-1.8 m a frame)
+
 class ConfusionMatrix:
     """Confusion matrix accumulated over images; rows = GT class, columns = predicted class.
 

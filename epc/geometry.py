@@ -45,9 +45,15 @@ def invert_transform(T):
 
 
 def stereo_transform(baseline, batch, dtype=torch.float32, device=None):
-    """T_{left->right}: a pure x-translation by -baseline (the right camera sits at +baseline)."""
+    """(batch, 4, 4) T_{target->partner}: a pure x-translation by -baseline (the partner sits at
+    x = +baseline). baseline: one number for the whole batch or a (batch,) tensor, one signed
+    baseline per sample."""
+    baseline = torch.as_tensor(baseline, dtype=dtype, device=device)
+    if baseline.dim() > 1 or (baseline.dim() == 1 and baseline.shape[0] != batch):
+        raise ValueError(f"stereo_transform: baseline must be a number or a ({batch},) tensor, got shape "
+                         f"{tuple(baseline.shape)}")
     T = torch.eye(4, dtype=dtype, device=device).repeat(batch, 1, 1)
-    T[:, 0, 3] = -torch.as_tensor(baseline, dtype=dtype, device=device)
+    T[:, 0, 3] = -baseline
     return T
 
 

@@ -20,9 +20,6 @@ import epc_ops
 
 from .geometry import backproject, pixel_grid, transform_points
 
-MOVING_THRESHOLD = 3.0  # ||M_d|| above this marks a pixel as moving (the paper's evaluation)
-
-
 @dataclass
 class ParsedMotion:
     """HMP outputs for one (target, source) pair at one scale; all (B, *, H, W)."""
@@ -35,8 +32,9 @@ class ParsedMotion:
     projected_depth: torch.Tensor    # D^_s(p_st) (B,1)
     sampled_depth: torch.Tensor      # D_s(p_sf) (B,1), bilinear sample of the source depth (border padding)
 
-    def moving(self, threshold=MOVING_THRESHOLD):
-        """Binary segmentation (B,1): ||M_d|| > threshold."""
+    def moving(self, threshold):
+        """Binary segmentation (B,1): ||M_d|| > threshold (each protocol's threshold:
+        epc.evaluate.KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD)."""
         return (channel_norm(self.dynamic_motion) > threshold).to(self.dynamic_motion.dtype)
 
 

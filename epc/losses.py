@@ -208,7 +208,8 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
         poses_ts: per source, (B, 4, 4) T_{t->s}. K: (B, 3, 3) at full resolution.
         weights: :class:`LossWeights`. alpha_s: moving-mask sharpness.
         stereo: optional ``(image_right (B,3,H,W), baseline)``: adds the stereo terms, using the
-            second disparity channel of disp_target as the right image's.
+            second disparity channel of disp_target as the right image's; baseline is a number or
+            a (B,) tensor of each sample's signed baseline (see :func:`epc.geometry.stereo_transform`).
         reprojection: how L_vs(D) combines the sources where no flow exists (stage 1), see
             :func:`rigid_view_synthesis_without_flow`.
 
@@ -283,8 +284,9 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
                     rigid_mask = parsed.visibility * (1 - parsed.moving_mask.detach())
                 with scope("loss.dvs"):
                     if need["dvs"]:
-                        terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, parsed.rigid_flow)[0],
-                                                                          rigid_mask)
+                        # V_d = V (1 - S), and only where the rigid match falls inside the source (as in stage 1).
+                        synthesized, inside = epc_ops.warp(I_s, parsed.rigid_flow)
+                        terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, synthesized, rigid_mask * inside)
                 with scope("loss.consistency"):
                     if need["dc"]:
                         terms["dc"] = terms["dc"] + depth_consistency(parsed, rigid_mask)
@@ -308,6 +310,7 @@ def stereo_terms(image_left, image_right, disparities, K, baseline):
     """Stereo losses for the left image and its right partner at one scale.
 
     disparities: (B, 2, H, W): the left and the right image's disparity (both from the left image).
+    baseline: a number or (B,) signed baselines (the partner at x = +baseline).
     Returns {"cvs": view synthesis of each image from the other through the rigid stereo flow,
     masked by the visibility of that flow; "cs": smoothness of the right disparity;
     "lr": |disp_left - disp_right sampled at the left pixels' matches|, masked}.

@@ -24,7 +24,10 @@ and, for every frame that has a next frame (all but the last):
     visibility/t.png      the HMP visibility V of frame t in frame t+1: pixels with V < 1
                           (occluded in t+1) tinted blue, in proportion to 1 - V
     moving/t.png          the soft moving-object mask S (alpha_s = --alpha-s, default 0.01), tinted red
-    moving/t_mask.png     S > --moving-threshold (default 0.5), tinted red
+    moving/t_mask.png     ||M_d|| > --moving-threshold, tinted red (default: the evaluation protocol's
+                          threshold for the checkpoint's data, epc.evaluate.SYNTHETIC_MOVING_THRESHOLD
+                          for the synthetic world, KITTI_MOVING_THRESHOLD (the paper's 3) otherwise;
+                          in the network's depth units)
 
 and, for a sequence (2+ frames):
 
@@ -57,6 +60,7 @@ import torch
 from .data import io
 from .data.kitti import resize_image
 from .data.other import DEFAULT_FOV_DEG, IMAGE_EXTENSIONS, intrinsics_from_fov
+from .evaluate import KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD
 from .geometry import scale_intrinsics
 from .hmp import parse_motion
 from .inference import Networks, resize_map
@@ -257,11 +261,12 @@ class Predictor:
         image = np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
         V = resize_map(parsed.visibility, (H, W))
         S = resize_map(parsed.moving_mask, (H, W))
+        moving = resize_map(parsed.moving(self.threshold), (H, W))
         write_rgb(os.path.join(self.out, "visibility", name + ".png"),
                   overlay_mask(image, 1 - np.clip(V, 0, 1), OCCLUDED_COLOUR, alpha=0.6))
         write_rgb(os.path.join(self.out, "moving", name + ".png"), overlay_mask(image, S, MOVING_COLOUR, alpha=0.6))
         write_rgb(os.path.join(self.out, "moving", name + "_mask.png"),
-                  overlay_mask(image, (S > self.threshold).astype(np.float64), MOVING_COLOUR, alpha=0.6))
+                  overlay_mask(image, (moving > 0.5).astype(np.float64), MOVING_COLOUR, alpha=0.6))
         for key in ("flow", "visibility", "moving"):
             self.counts[key] += 1
 
@@ -309,8 +314,10 @@ def main(argv=None):
     k.add_argument("--fov", type=float, help=f"horizontal field of view in degrees (default {DEFAULT_FOV_DEG:g})")
     k.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="pinhole intrinsics in pixels of the input size")
     parser.add_argument("--size", metavar="HxW", help="network input size (default: the checkpoint's data size)")
-    parser.add_argument("--moving-threshold", type=float, default=0.5,
-                        help="S above this is moving in moving/*_mask.png (default 0.5)")
+    parser.add_argument("--moving-threshold", type=float,
+                        help="the HMP's ||M_d|| above which a pixel is moving in moving/*_mask.png (default: the "
+                             f"evaluation protocol's, {SYNTHETIC_MOVING_THRESHOLD:g} for a synthetic-world run, "
+                             f"{KITTI_MOVING_THRESHOLD:g} otherwise)")
     parser.add_argument("--alpha-s", type=float, default=0.01, help="moving-mask sharpness alpha_s (default 0.01)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -340,6 +347,8 @@ def main(argv=None):
     except (FileNotFoundError, ValueError) as error:
         parser.error(f"--checkpoint: {error}")
     net_size = size or (config.data.height, config.data.width)
+    if args.moving_threshold is None:
+        args.moving_threshold = SYNTHETIC_MOVING_THRESHOLD if config.data.source == "synthetic" else KITTI_MOVING_THRESHOLD
 
     try:   # the first frame is decoded here, so an unreadable input stops before anything is written
         source = FrameSource(args.input)
@@ -364,7 +373,7 @@ def main(argv=None):
     if n >= 2:
         print(f"  flow/        {c['flow']} flow(s) t->t+1: colour-wheel PNG, KITTI PNG (*_kitti.png), float32 .npy")
         print(f"  visibility/  {c['visibility']} overlay(s) of the occluded pixels (1 - V)")
-        print(f"  moving/      {c['moving']} overlay(s) of S and {c['moving']} of S > {args.moving_threshold:g} "
+        print(f"  moving/      {c['moving']} overlay(s) of S and {c['moving']} of ||M_d|| > {args.moving_threshold:g} "
               f"(*_mask.png)")
         print(f"  trajectory.txt ({len(poses)} camera-to-world poses, KITTI format) and trajectory.png (top view)")
     else:

@@ -7,9 +7,9 @@ benchmarks) and the trivial baselines beside them.
 - flow: EPE of F_{t->t+1} over all, non-occluded and occluded pixels (pooled
   over pixels, as Sintel).
 - odometry: 5-frame snippet ATE of the chained frame-to-frame poses.
-- segmentation: ||M_d|| > MOVING_THRESHOLD of the HMP (depth median-scaled to
-  metres first, so the threshold is in metres per frame) against the moving
-  objects, scores pooled over pixels.
+- segmentation: ||M_d|| > evaluate.SYNTHETIC_MOVING_THRESHOLD (0.5 m) of the HMP
+  (depth median-scaled to metres first, so the threshold is in metres per
+  frame) against the moving objects, scores pooled over pixels.
 """
 import math
 
@@ -20,8 +20,14 @@ from . import evaluate
 from .geometry import invert_transform
 from .hmp import parse_motion
 
-MOVING_THRESHOLD = 0.5   # metres of unexplained 3D motion per frame (synthetic cars move 0.2-1.8 m/frame)
 DEPTH_CAP = 80.0
+# What eval.json says of the protocol (epc.train's and `epc.eval synthetic`'s).
+PROTOCOL = {"depth": f"median scaling, {evaluate.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m, no crop",
+            "flow": "EPE pooled over pixels (all, non-occluded, occluded)",
+            "odometry": "5-frame ATE of chained poses",
+            "segmentation": f"HMP ||M_d|| > {evaluate.SYNTHETIC_MOVING_THRESHOLD:g} m (depth median-scaled to metres), "
+                            "pooled confusion matrix",
+            "moving_threshold": evaluate.SYNTHETIC_MOVING_THRESHOLD}
 
 
 def _median_scale(pred, gt):
@@ -29,7 +35,7 @@ def _median_scale(pred, gt):
     return float(np.median(gt[mask]) / np.median(pred[mask])) if mask.any() else 1.0
 
 
-def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_threshold=MOVING_THRESHOLD):
+def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_threshold=evaluate.SYNTHETIC_MOVING_THRESHOLD):
     """All metrics of the networks (an epc.inference.Networks, which puts them in eval mode) on a
     SyntheticSnippets dataset. Returns the eval.json layout."""
     depth_acc = evaluate.MeanAccumulator()

@@ -3,7 +3,7 @@ OptFlowNet with Algorithm 1 of EPC++, then evaluates them.
 
     python -m epc.train                          # built-in synthetic world, minutes on a CPU
     python -m epc.train --stereo                 # adds the stereo terms
-    python -m epc.train --preset kitti-mono --data-root /data/kitti_raw --split-file train.txt
+    python -m epc.train --preset kitti-mono --data-root /data/kitti_raw   # Eigen/Zhou training split
     python -m epc.train --config run.yaml --set data.height=96 --set stages.0.steps=50
     python -m epc.train --resume runs/default    # continues at the exact stage and step
     torchrun --nproc_per_node=2 -m epc.train ... # DistributedDataParallel (gloo on CPU)
@@ -30,7 +30,7 @@ from .geometry import pose_vec_to_mat
 from .losses import LossWeights, needed_networks, needs_source_depth, snippet_losses
 from .models import DepthNet, MotionNet, OptFlowNet
 from .inference import Networks
-from .synthetic_eval import baselines, evaluate_networks
+from .synthetic_eval import PROTOCOL as SYNTHETIC_PROTOCOL, baselines, evaluate_networks
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -60,8 +60,9 @@ def build_datasets(config):
                       cache_dir=cache)
         return (SyntheticSnippets("train", d.train_sequences, **common),
                 SyntheticSnippets("test", d.test_sequences, **common))
-    from .data.kitti import KittiRawSnippets   # real data: no held-out synthetic evaluation
-    return KittiRawSnippets(d.root, d.split_file, d.height, d.width, stereo=d.stereo), None
+    from .data.kitti import kitti_training_snippets   # real data: no held-out synthetic evaluation
+    return kitti_training_snippets(d.root, d.height, d.width, split=d.split, split_file=d.split_file,
+                                   allow_test_drives=d.allow_test_drives, stereo=d.stereo), None
 
 
 def batch_indices(step, batch_size, size, seed, stage_index, rank=0, world=1):
@@ -139,8 +140,8 @@ def run_flow(nets, batch, stage, config):
 
 def stage_losses(batch, stage, config, weights, disp_t, disp_s, poses, flows_ts, flows_st):
     """The loss terms of a batch given the networks' outputs (None where a stage needs none)."""
-    stereo = (batch["target_right"], float(batch["baseline"][0])) \
-        if config.data.stereo and stage.train == "depth_motion" else None
+    # Every sample's own signed baseline: a batch mixes left-camera (+b) and right-camera (-b) targets.
+    stereo = (batch["target_right"], batch["baseline"]) if config.data.stereo and stage.train == "depth_motion" else None
     sources = batch["sources"]
     return snippet_losses(batch["target"], [sources[:, 0], sources[:, 1]], disp_t, disp_s, flows_ts, flows_st, poses,
                           batch["K"], weights, stage.alpha_s, stereo=stereo, reprojection=config.reprojection)
@@ -448,6 +449,7 @@ def train(config, out_dir, resume=False, progress=True):
     final = dict(results["stages"][config.stages[-1].name])
     final["baselines"] = baselines(train_set, test_set)
     final["stages"] = results["stages"]
+    final["protocol"] = dict(SYNTHETIC_PROTOCOL)
     with open(os.path.join(out_dir, "eval.json"), "w") as f:
         json.dump(final, f, indent=2)
     print_table(final)
@@ -481,11 +483,15 @@ def main(argv=None):
     parser.add_argument("--stereo", action="store_true", help="train with the stereo partner (stereo terms)")
     parser.add_argument("--precision", choices=cfg.PRECISIONS, help="fp32 (default) or bf16 (CPU autocast)")
     parser.add_argument("--data-root", help="KITTI raw root (kitti presets)")
-    parser.add_argument("--split-file", help="KITTI training frame list")
+    parser.add_argument("--split-file", help="KITTI training frame list (default: every frame of the Eigen/Zhou "
+                        "split, data.split; frames of the Eigen test drives are refused)")
     parser.add_argument("--steps-scale", type=float, default=1.0, help="multiply every stage's steps (quick runs)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     try:
+        if args.stereo and args.preset == "kitti-mono" and not args.resume:
+            raise ValueError("--stereo with --preset kitti-mono would keep the mono lambdas; use --preset kitti-stereo "
+                             "(the paper's stereo schedule: lambda_dvs 2.5, lambda_fc 0.02)")
         if args.resume:
             config = cfg.load(os.path.join(args.resume, "config.json"))
         else:

@@ -29,7 +29,7 @@ def test_moving_object_shows_its_3d_motion_and_a_high_mask():
     assert motion[:, background].abs().max() < 1e-9
     assert parsed.moving_mask[0, 0][inside].min() > 0.95          # 1 - exp(-2 * 1.5)
     assert parsed.moving_mask[0, 0][background].max() < 1e-9
-    assert torch.equal(parsed.moving()[0, 0].bool(), torch.zeros_like(inside))   # 1.5 m < threshold 3
+    assert torch.equal(parsed.moving(3.0)[0, 0].bool(), torch.zeros_like(inside))   # 1.5 m < threshold 3
     assert torch.equal(parsed.moving(threshold=1.0)[0, 0][inside].bool(), torch.ones_like(inside[inside]))
 
 

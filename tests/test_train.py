@@ -47,6 +47,7 @@ def test_every_stage_runs_and_writes_the_evaluation(tmp_path):
         for key in keys:
             assert key in saved[task] and key in saved["baselines"][task]
     assert list(saved["stages"]) == [s.name for s in tiny_config().stages]
+    assert saved["protocol"]["moving_threshold"] == 0.5   # the synthetic protocol's, in metres
     assert result["depth"]["abs_rel"] == saved["depth"]["abs_rel"]
     assert (tmp_path / "config.json").exists() and (tmp_path / "checkpoint.pt").exists()
     assert any((tmp_path / "tensorboard").iterdir())

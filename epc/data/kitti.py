@@ -42,8 +42,8 @@ import torch
 from .. import geometry
 from . import io
 
-__all__ = ["split_path", "scale_intrinsics", "resize_image", "KittiRawSnippets", "KittiFlow",
-           "KittiOdometry"]
+__all__ = ["split_path", "scale_intrinsics", "resize_image", "KittiRawSnippets", "kitti_training_snippets",
+           "KittiFlow", "KittiOdometry"]
 
 SPLITS_DIR = os.path.join(os.path.dirname(__file__), "splits")
 _STEREO_PARTNER = {0: 1, 1: 0, 2: 3, 3: 2}
@@ -267,6 +267,38 @@ def _read_scene_list(spec):
         path = split_path("eigen", "test_scenes.txt") if spec == "eigen" else spec
         return {ln.split()[0] for ln in _read_lines(path)}
     return set(spec)
+
+
+def _drive_of(name):
+    """'2011_09_26_drive_0117' from a sample name 'date/date_drive_XXXX_sync/image_0x/data/N.png'."""
+    return name.split("/")[1].replace("_sync", "")
+
+
+def kitti_training_snippets(root, height, width, split="eigen_zhou", split_file=None, allow_test_drives=False,
+                            **kwargs):
+    """The KITTI raw training set of the kitti presets.
+
+    split "eigen_zhou" (the paper's, SfMLearner's): the drives of the 28 Eigen test scenes left out and
+    SfMLearner's static frames removed; "all": no filter. split_file, if given, lists the frames to
+    start from (else every frame under root). A set that still holds a frame of an Eigen test drive
+    (split "all", or a split file naming one) raises ValueError unless allow_test_drives is true:
+    training on them makes the depth evaluation's numbers incomparable with published ones.
+    Other keyword arguments go to :class:`KittiRawSnippets`.
+    """
+    if split not in ("eigen_zhou", "all"):
+        raise ValueError(f"kitti_training_snippets: split must be 'eigen_zhou' or 'all', got {split!r}")
+    if split == "eigen_zhou":
+        kwargs.update(exclude_scenes="eigen", static_frames=split_path("eigen", "static_frames.txt"))
+    dataset = KittiRawSnippets(root, split_file, height, width, **kwargs)
+    if not allow_test_drives:
+        test_drives = _read_scene_list("eigen")
+        leaked = [n for n in dataset.names if _drive_of(n) in test_drives]
+        if leaked:
+            drives = sorted({_drive_of(n) for n in leaked})
+            raise ValueError(f"the KITTI training set holds {len(leaked)} frame(s) of {len(drives)} Eigen test drive(s) "
+                             f"({', '.join(drives[:3])}{', ...' if len(drives) > 3 else ''}; first: {leaked[0]}); "
+                             "use data.split = 'eigen_zhou', or set data.allow_test_drives = true to train on them")
+    return dataset
 
 
 class KittiRawSnippets(SnippetDataset):
