@@ -204,3 +204,29 @@ def test_error_cases(case, checkpoint, tmp_path, capsys):
         assert str(source) in err
     if case in ("garbage_checkpoint", "incompatible_checkpoint"):
         assert str(ckpt) in err
+
+
+def test_the_moving_mask_is_the_norm_of_m_d_over_the_threshold(checkpoint, tmp_path, monkeypatch):
+    # The HMP replaced by a known parse: ||M_d|| = 5 on the left half, 1 on the right, and S = 0.9
+    # everywhere. ||M_d|| > 3 marks the left half only (S > 0.5 would mark everything).
+    from epc.hmp import ParsedMotion
+
+    def known_parse(depth_t, *args):
+        B, _, h, w = depth_t.shape
+        dynamic = torch.zeros(B, 3, h, w)
+        dynamic[:, 0, :, : w // 2], dynamic[:, 0, :, w // 2:] = 5.0, 1.0
+        ones = torch.ones(B, 1, h, w)
+        return ParsedMotion(ones, 0.9 * ones, dynamic, dynamic, torch.zeros(B, 2, h, w), ones, ones)
+
+    monkeypatch.setattr(predict, "parse_motion", known_parse)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        cv2.imwrite(str(frames / f"{k}.png"), rng.integers(0, 256, (32, 64, 3), dtype=np.uint8))
+    out = tmp_path / "out"
+    assert run_main(["--checkpoint", checkpoint, "--input", frames, "--out", out, "--moving-threshold", "3"]) == 0
+    image = cv2.imread(str(frames / "0.png"))
+    tinted = (cv2.imread(str(out / "moving" / "000000_mask.png")) != image).any(2)
+    assert tinted[:, :32].all() and not tinted[:, 32:].any()
+    assert (cv2.imread(str(out / "moving" / "000000.png")) != image).any(2).all()   # S itself everywhere
