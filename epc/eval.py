@@ -1,7 +1,7 @@
 """Command line of the benchmarks: `python -m epc.eval TASK --gt DIR --pred DIR [--out result.json]`.
 
 Tasks: depth, flow, odometry, segmentation, sceneflow, make3d (folders of predictions in the standard
-file formats, scored by epc.evaluate) and synthetic. Each prints a table and, with --out, writes a
+file formats, scored by epc.metrics) and synthetic. Each prints a table and, with --out, writes a
 JSON holding the metrics, the protocol variant that ran and the numbers of frames / pixels counted.
 Run `python -m epc.eval TASK -h` for the layouts each task expects.
 
@@ -25,7 +25,7 @@ import sys
 
 import numpy as np
 
-from epc import evaluate as ev
+from epc import metrics as ev
 
 NOT_AVAILABLE = ("not available yet for this task: running a checkpoint on it (available for depth, flow "
                  "kitti2015/kitti2012/sintel, odometry, segmentation, sceneflow, make3d, synthetic); write "
@@ -240,7 +240,7 @@ def _ckpt_moving(args):
 
 MONO_SCENEFLOW = ("disp0 = f b / (k D_t); disp1 = f b / (k D1) with D1 the depth in frame t+1 of the point seen at "
                   "each pixel of t: D_t+1(p + F) where the HMP visibility V > 0.5, else the rigid z of T phi(p | D_t); "
-                  "k = median(f b / disp_occ_0) / median(D_t) per image (epc.evaluate.mono_sceneflow_disparities, "
+                  "k = median(f b / disp_occ_0) / median(D_t) per image (epc.metrics.mono_sceneflow_disparities, "
                   f"b = {ev.KITTI_BASELINE} m); flow = the flow network, upsampled with vector scaling")
 
 

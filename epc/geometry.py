@@ -5,6 +5,7 @@ poses are (B, 4, 4); depths (B, 1, H, W) in metres (or the network's unit);
 intrinsics K (B, 3, 3) in pixels of the image they are used with.
 """
 import torch
+import torch.nn.functional as F
 
 
 def euler_to_rotation(angles):
@@ -87,3 +88,14 @@ def backproject(depth, K, pixels=None):
 def transform_points(T, points):
     """Applies (B, 4, 4) or (B, 3, 4) transforms to (B, 3, H, W) points."""
     return torch.einsum("bij,bjhw->bihw", T[:, :3, :3], points) + T[:, :3, 3, None, None]
+
+
+def resize_flow(flow, size):
+    """Bilinear resize of a (B, 2, h, w) flow in pixels to `size` (H, W), the vectors rescaled with it
+    (u by W / w, v by H / h; align_corners=False)."""
+    H, W = size
+    h, w = flow.shape[2:]
+    if (h, w) == (H, W):
+        return flow
+    up = F.interpolate(flow, size=(H, W), mode="bilinear", align_corners=False)
+    return up * torch.tensor([W / w, H / h], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)

@@ -34,7 +34,7 @@ class ParsedMotion:
 
     def moving(self, threshold):
         """Binary segmentation (B,1): ||M_d|| > threshold (each protocol's threshold:
-        epc.evaluate.KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD)."""
+        epc.metrics.KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD)."""
         return (channel_norm(self.dynamic_motion) > threshold).to(self.dynamic_motion.dtype)
 
 

@@ -2,12 +2,12 @@
 
 The datasets of epc.data are built at the network size (height, width); their ground truth stays at
 the original resolution, so every prediction is resized back to the GT size here (flow vectors
-rescaled, epc.evaluate.upsample_flow). Used by ``python -m epc.eval TASK --checkpoint RUN_DIR``.
+rescaled, epc.metrics.upsample_flow). Used by ``python -m epc.eval TASK --checkpoint RUN_DIR``.
 """
 import numpy as np
 import torch
 
-from . import evaluate as ev
+from . import metrics as ev
 from .geometry import pose_vec_to_mat
 
 

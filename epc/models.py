@@ -14,6 +14,8 @@ import torch.nn.functional as F
 
 import epc_ops
 
+from .geometry import resize_flow
+
 INPUT_MULTIPLE = 8
 NUM_SCALES = 4
 
@@ -236,7 +238,7 @@ class OptFlowNet(nn.Module):
                 corr = epc_ops.cost_volume(f1, f2, self.MAX_DISPLACEMENT)
                 inputs = []
             else:
-                flow = upsample_flow(flow, f1.shape[2:])
+                flow = resize_flow(flow, f1.shape[2:])
                 corr = epc_ops.cost_volume(f1, epc_ops.warp(f2, flow)[0], self.MAX_DISPLACEMENT)
                 inputs = [f1, flow]
             delta, features = decoder(torch.cat([F.leaky_relu(corr, 0.1)] + inputs, 1))
@@ -245,7 +247,7 @@ class OptFlowNet(nn.Module):
                 flow = flow + self.context(torch.cat([flow, features], 1))
             flows[level] = flow
         H, W = size
-        return [upsample_flow(flows[level], (H >> s, W >> s)) for s, level in enumerate((2, 3, 4, 5))]
+        return [resize_flow(flows[level], (H >> s, W >> s)) for s, level in enumerate((2, 3, 4, 5))]
 
     def forward(self, image1, image2, both_directions=False):
         f1, f2 = self.features(image1), self.features(image2)
@@ -256,16 +258,6 @@ class OptFlowNet(nn.Module):
 
     def forward_both(self, image1, image2):
         return self(image1, image2, both_directions=True)
-
-
-def upsample_flow(flow, size):
-    """Bilinear resize of a flow in pixels to `size`, rescaling the vectors with it."""
-    H, W = size
-    h, w = flow.shape[2:]
-    if (h, w) == (H, W):
-        return flow
-    up = F.interpolate(flow, size=(H, W), mode="bilinear", align_corners=False)
-    return up * torch.tensor([W / w, H / h], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)
 
 
 def count_parameters(module):

@@ -25,7 +25,7 @@ and, for every frame that has a next frame (all but the last):
                           (occluded in t+1) tinted blue, in proportion to 1 - V
     moving/t.png          the soft moving-object mask S (alpha_s = --alpha-s, default 0.01), tinted red
     moving/t_mask.png     ||M_d|| > --moving-threshold, tinted red (default: the evaluation protocol's
-                          threshold for the checkpoint's data, epc.evaluate.SYNTHETIC_MOVING_THRESHOLD
+                          threshold for the checkpoint's data, epc.metrics.SYNTHETIC_MOVING_THRESHOLD
                           for the synthetic world, KITTI_MOVING_THRESHOLD (the paper's 3) otherwise;
                           in the network's depth units)
 
@@ -60,11 +60,11 @@ import torch
 from .data import io
 from .data.kitti import resize_image
 from .data.other import DEFAULT_FOV_DEG, IMAGE_EXTENSIONS, intrinsics_from_fov
-from .evaluate import KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD
-from .geometry import scale_intrinsics
+from .metrics import KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD
+from .geometry import resize_flow, scale_intrinsics
 from .hmp import parse_motion
 from .inference import Networks, resize_map
-from .models import INPUT_MULTIPLE, upsample_flow
+from .models import INPUT_MULTIPLE
 from .visualize import colorize_depth, flow_to_color, overlay_mask
 
 FRAME_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp")
@@ -254,7 +254,7 @@ class Predictor:
         parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, self.K_net, T.float(), self.alpha_s)
         H, W = self.input_size
         name = f"{t:06d}"
-        flow = upsample_flow(flow_ts, (H, W))[0].permute(1, 2, 0).numpy().astype(np.float32)
+        flow = resize_flow(flow_ts, (H, W))[0].permute(1, 2, 0).numpy().astype(np.float32)
         np.save(os.path.join(self.out, "flow", name + ".npy"), flow)
         write_rgb(os.path.join(self.out, "flow", name + ".png"), flow_to_color(flow))
         io.write_kitti_flow_png(os.path.join(self.out, "flow", name + "_kitti.png"), flow)

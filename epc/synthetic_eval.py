@@ -1,5 +1,5 @@
 """Evaluation of trained networks on held-out synthetic sequences, all five
-tasks, with the metrics of :mod:`epc.evaluate` (the same code as the real
+tasks, with the metrics of :mod:`epc.metrics` (the same code as the real
 benchmarks) and the trivial baselines beside them.
 
 - depth: KITTI protocol without the Garg crop (the synthetic images have no
@@ -7,7 +7,7 @@ benchmarks) and the trivial baselines beside them.
 - flow: EPE of F_{t->t+1} over all, non-occluded and occluded pixels (pooled
   over pixels, as Sintel).
 - odometry: 5-frame snippet ATE of the chained frame-to-frame poses.
-- segmentation: ||M_d|| > evaluate.SYNTHETIC_MOVING_THRESHOLD (0.5 m) of the HMP
+- segmentation: ||M_d|| > metrics.SYNTHETIC_MOVING_THRESHOLD (0.5 m) of the HMP
   (depth median-scaled to metres first, so the threshold is in metres per
   frame) against the moving objects, scores pooled over pixels.
 """
@@ -16,31 +16,31 @@ import math
 import numpy as np
 import torch
 
-from . import evaluate
+from . import metrics
 from .geometry import invert_transform
 from .hmp import parse_motion
 
 DEPTH_CAP = 80.0
 # What eval.json says of the protocol (epc.train's and `epc.eval synthetic`'s).
-PROTOCOL = {"depth": f"median scaling, {evaluate.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m, no crop",
+PROTOCOL = {"depth": f"median scaling, {metrics.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m, no crop",
             "flow": "EPE pooled over pixels (all, non-occluded, occluded)",
             "odometry": "5-frame ATE of chained poses",
-            "segmentation": f"HMP ||M_d|| > {evaluate.SYNTHETIC_MOVING_THRESHOLD:g} m (depth median-scaled to metres), "
+            "segmentation": f"HMP ||M_d|| > {metrics.SYNTHETIC_MOVING_THRESHOLD:g} m (depth median-scaled to metres), "
                             "pooled confusion matrix",
-            "moving_threshold": evaluate.SYNTHETIC_MOVING_THRESHOLD}
+            "moving_threshold": metrics.SYNTHETIC_MOVING_THRESHOLD}
 
 
 def _median_scale(pred, gt):
-    mask = (gt > evaluate.MIN_DEPTH) & (gt < DEPTH_CAP)
+    mask = (gt > metrics.MIN_DEPTH) & (gt < DEPTH_CAP)
     return float(np.median(gt[mask]) / np.median(pred[mask])) if mask.any() else 1.0
 
 
-def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_threshold=evaluate.SYNTHETIC_MOVING_THRESHOLD):
+def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_threshold=metrics.SYNTHETIC_MOVING_THRESHOLD):
     """All metrics of the networks (an epc.inference.Networks, which puts them in eval mode) on a
     SyntheticSnippets dataset. Returns the eval.json layout."""
-    depth_acc = evaluate.MeanAccumulator()
+    depth_acc = metrics.MeanAccumulator()
     flows = _FlowSplits()
-    confusion = evaluate.ConfusionMatrix(2)
+    confusion = metrics.ConfusionMatrix(2)
     step_poses = {}   # (sequence, frame) -> T_{frame -> frame+1}
     n = len(dataset)
     batches = range(0, n, batch_size)
@@ -56,7 +56,7 @@ def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_thre
         flow_ts, flow_st = nets.flows(target, sources[:, 1])
         for b, item in enumerate(items):
             gt = item["depth_gt"][0].numpy()
-            depth_acc.add(evaluate.eval_depth_kitti(gt, depth_t[b, 0].numpy(), median_scaling=True, cap=DEPTH_CAP,
+            depth_acc.add(metrics.eval_depth_kitti(gt, depth_t[b, 0].numpy(), median_scaling=True, cap=DEPTH_CAP,
                                                     garg_crop=False))
             flows.add(item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(), flow_ts[b].numpy())
             k, i = int(item["sequence"]), int(item["frame"])
@@ -102,9 +102,9 @@ def _pooled_ate(dataset, trajectories):
     """ate_mean / ate_std over the snippets of all sequences (per-sequence results combined)."""
     means, stds, counts = [], [], []
     for seq, est in zip(dataset.sequences, trajectories):
-        if est.shape[0] < evaluate.ATE_SNIPPET_LEN:
+        if est.shape[0] < metrics.ATE_SNIPPET_LEN:
             continue
-        r = evaluate.ate_5frame_sequence(seq["poses"].double().numpy()[:est.shape[0]], est)
+        r = metrics.ate_5frame_sequence(seq["poses"].double().numpy()[:est.shape[0]], est)
         means.append(r["ate_mean"]), stds.append(r["ate_std"]), counts.append(r["n_snippets"])
     if not counts:
         return {"ate_mean": float("nan"), "ate_std": float("nan")}
@@ -124,7 +124,7 @@ class _FlowSplits:
         occluded = occlusion > 0.5
         for name, valid in (("all", np.ones_like(occluded)), ("noc", ~occluded), ("occ", occluded)):
             if valid.any():
-                r = evaluate.flow_errors(gt, valid, pred)
+                r = metrics.flow_errors(gt, valid, pred)
                 self.sums[name][0] += r["epe"] * r["n"]
                 self.sums[name][1] += r["n"]
 
@@ -135,15 +135,15 @@ class _FlowSplits:
 def baselines(train_dataset, test_dataset):
     """Constant depth (the training median), zero flow, identity pose, all-static mask."""
     train_depth = torch.cat([s["depth"].flatten() for s in train_dataset.sequences])
-    median = float(train_depth[(train_depth > evaluate.MIN_DEPTH) & (train_depth < DEPTH_CAP)].median())
-    depth_acc = evaluate.MeanAccumulator()
+    median = float(train_depth[(train_depth > metrics.MIN_DEPTH) & (train_depth < DEPTH_CAP)].median())
+    depth_acc = metrics.MeanAccumulator()
     flows = _FlowSplits()
-    confusion = evaluate.ConfusionMatrix(2)
+    confusion = metrics.ConfusionMatrix(2)
     for n in range(len(test_dataset)):
         item = test_dataset[n]
         gt = item["depth_gt"][0].numpy()
         # No median scaling: the constant is already in metres.
-        depth_acc.add(evaluate.eval_depth_kitti(gt, np.full_like(gt, median), median_scaling=False, cap=DEPTH_CAP,
+        depth_acc.add(metrics.eval_depth_kitti(gt, np.full_like(gt, median), median_scaling=False, cap=DEPTH_CAP,
                                                 garg_crop=False))
         flows.add(item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(), np.zeros_like(item["flow_gt"].numpy()))
         confusion.add(item["moving_gt"][0].numpy() > 0.5, np.zeros_like(gt, dtype=bool))

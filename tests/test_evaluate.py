@@ -1,4 +1,4 @@
-"""epc.evaluate (metrics, protocols) and epc.eval (command line).
+"""epc.metrics (metrics, protocols) and epc.eval (command line).
 
 Hand-made arrays with known answers, then the reference values of docs/evaluation.md and the
 PROVENANCE.txt files of ../shared/data (skipped when that folder is absent).
@@ -16,7 +16,7 @@ import torch
 
 from conftest import SHARED
 from epc import eval as cli
-from epc import evaluate as ev
+from epc import metrics as ev
 
 DATA = os.path.join(SHARED, "data")
 ROOT = os.path.join(os.path.dirname(__file__), "..")

@@ -11,7 +11,7 @@ import torch
 
 import epc_ops
 from epc import config as cfg
-from epc import evaluate, losses, train
+from epc import losses, metrics, train
 from epc.data.kitti import split_path
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
@@ -209,8 +209,8 @@ def test_depth_view_synthesis_with_flow_masks_matches_outside_the_source():
 # ------------------------------------------------------------------ moving thresholds
 
 def test_one_moving_threshold_per_protocol():
-    assert evaluate.KITTI_MOVING_THRESHOLD == 3.0          # the paper's ||M_d|| > 3
-    assert evaluate.SYNTHETIC_MOVING_THRESHOLD == 0.5      # metres a frame
+    assert metrics.KITTI_MOVING_THRESHOLD == 3.0          # the paper's ||M_d|| > 3
+    assert metrics.SYNTHETIC_MOVING_THRESHOLD == 0.5      # metres a frame
     from epc import eval as eval_cli
     from epc.synthetic_eval import PROTOCOL
     args = eval_cli.build_parser().parse_args(["segmentation", "--gt", "g", "--checkpoint", "c"])

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 import epc_ops
-from epc import models
+from epc import geometry
 from epc.models import DepthNet, MotionNet, OptFlowNet, count_parameters
 
 
@@ -78,7 +78,7 @@ def test_sizes_not_multiple_of_8_are_refused(net, size):
 
 def test_upsample_flow_rescales_vectors():
     flow = torch.ones(1, 2, 4, 6)
-    up = models.upsample_flow(flow, (8, 24))
+    up = geometry.resize_flow(flow, (8, 24))
     assert torch.allclose(up[:, 0], torch.full((1, 8, 24), 4.0)) and torch.allclose(up[:, 1], torch.full((1, 8, 24), 2.0))
 
 

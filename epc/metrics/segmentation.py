@@ -1,0 +1,60 @@
+"""Moving-object segmentation metrics (2 classes, pooled confusion matrix; docs/evaluation.md)."""
+import numpy as np
+
+from .common import _mask, _np, _same_shape
+
+# ||M_d|| above which the HMP marks a pixel as moving, one per protocol (docs/evaluation.md).
+KITTI_MOVING_THRESHOLD = 3.0       # the paper's M_d > 3; depth scaled to metres by disp_occ_0 where it exists
+SYNTHETIC_MOVING_THRESHOLD = 0.5   # metres per frame (the synthetic world's cars move 0.2-1.8 m a frame)
+
+class ConfusionMatrix:
+    """Confusion matrix accumulated over images; rows = GT class, columns = predicted class.
+
+    Scores (evaluation.md): pixel_acc = trace / total; mean_acc = mean over classes of diag / row sum;
+    IoU = diag / (row + col - diag); miou = mean IoU; fwiou = sum(row frequency * IoU). Classes
+    absent from both GT and prediction are left out of the means.
+    """
+
+    def __init__(self, num_classes=2):
+        self.num_classes = num_classes
+        self.matrix = np.zeros((num_classes, num_classes), dtype=np.int64)
+
+    def add(self, gt, pred, valid=None):
+        """gt, pred: (H, W) integer class maps (or bool masks); valid: optional (H, W) bool."""
+        g, p = _np(gt, np.int64), _np(pred, np.int64)
+        _same_shape(g, p, ("gt", "pred"))
+        if valid is not None:
+            v = _mask(valid, g.shape, "valid")
+            g, p = g[v], p[v]
+        k = self.num_classes
+        for name, a in (("gt", g), ("pred", p)):
+            if a.size and (a.min() < 0 or a.max() >= k):
+                raise ValueError(f"{name}: class ids must lie in [0, {k}), got [{a.min()}, {a.max()}]")
+        self.matrix += np.bincount(g.ravel() * k + p.ravel(), minlength=k * k).reshape(k, k)
+        return self
+
+    def scores(self):
+        m = self.matrix.astype(np.float64)
+        total = m.sum()
+        if total == 0:
+            raise ValueError("empty confusion matrix")
+        diag, rows, cols = np.diag(m), m.sum(1), m.sum(0)
+        present = (rows + cols) > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            acc = diag / rows
+            iou = diag / (rows + cols - diag)
+        freq = rows / total
+        return {"pixel_acc": float(diag.sum() / total),
+                "mean_acc": float(np.mean(acc[rows > 0])),
+                "miou": float(np.mean(iou[present])),
+                "fwiou": float(np.sum(freq[rows > 0] * iou[rows > 0])),
+                "n": float(total)}
+
+
+def segmentation_scores(gt_mask, pred_mask):
+    """Two-class scores of one image: gt_mask, pred_mask (H, W) bool or {0, 1} (obj_map > 0 = moving).
+
+    Returns pixel_acc, mean_acc, miou, fwiou, n (ConfusionMatrix; pool images with it instead).
+    """
+    g, p = _np(gt_mask) > 0, _np(pred_mask) > 0
+    return ConfusionMatrix(2).add(g, p).scores()
