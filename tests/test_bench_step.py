@@ -4,14 +4,14 @@ import json
 import subprocess
 import sys
 
-from epc import bench
+from epc import profiling
 
 
 def test_step_benchmark_splits_every_stage_by_part():
-    r, r_bf16 = bench.bench_one(64, 128, ["fp32", "bf16"], list(bench.STAGES), repeats=1, width_multiplier=0.125,
+    r, r_bf16 = profiling.bench_one(64, 128, ["fp32", "bf16"], list(profiling.STAGES), repeats=1, width_multiplier=0.125,
                                 threads=None)
     assert r["size"] == "64x128" and r["batch"] == 4 and r["peak_rss_mb"] > 0
-    assert (r["precision"], r_bf16["precision"]) == ("fp32", "bf16") and set(r_bf16["stages"]) == set(bench.STAGES)
+    assert (r["precision"], r_bf16["precision"]) == ("fp32", "bf16") and set(r_bf16["stages"]) == set(profiling.STAGES)
     for key, stage in r["stages"].items():
         parts = stage["parts"]
         assert stage["step"] > 0 and parts["optimizer"] > 0 and parts["losses.forward"] > 0

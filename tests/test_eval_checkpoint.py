@@ -12,7 +12,7 @@ import torch
 
 from epc import eval as cli
 from epc.data import io
-from epc.train import train
+from epc.training import train
 from test_data_loaders import DATE, DRIVE, data
 from test_train import tiny_config
 

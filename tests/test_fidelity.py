@@ -11,7 +11,7 @@ import torch
 
 import epc_ops
 from epc import config as cfg
-from epc import losses, metrics, train
+from epc import losses, metrics, runs, train, training
 from epc.data.kitti import split_path
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
@@ -46,7 +46,7 @@ def _stereo_cvs(batch, disp):
     config.data.stereo = True
     stage = config.stages[0]
     weights = losses.LossWeights(dvs=0, ds=0, cvs=1, cs=0, lr=0)
-    _, terms = train.stage_losses(batch, stage, config, weights, disp, None, None, None, None)
+    _, terms = training.stage_losses(batch, stage, config, weights, disp, None, None, None, None)
     return float(terms.cvs)
 
 
@@ -125,7 +125,7 @@ def test_kitti_presets_train_on_the_eigen_zhou_split_by_default(fake_raw):
     root, drive, n = fake_raw
     config = _kitti_config(root)
     assert (config.data.split, config.data.split_file, config.data.allow_test_drives) == ("eigen_zhou", None, False)
-    dataset, held_out = train.build_datasets(config)
+    dataset, held_out = runs.build_datasets(config)
     # The static frame n is removed, the test drive left out: only target n + 1 of the training drive.
     assert dataset.names == [f"{TRAIN_DATE}/{drive}/image_02/data/{n + 1:010d}.png"]
     assert dataset.static_removed >= 1 and held_out is None
@@ -134,14 +134,14 @@ def test_kitti_presets_train_on_the_eigen_zhou_split_by_default(fake_raw):
 def test_a_training_set_with_eigen_test_frames_is_refused_unless_asked_for(fake_raw, tmp_path):
     root, drive, n = fake_raw
     with pytest.raises(ValueError, match=r"1 frame\(s\) of 1 Eigen test drive.*2011_09_26_drive_0002.*allow_test_drives"):
-        train.build_datasets(_kitti_config(root, split="all"))
-    allowed, _ = train.build_datasets(_kitti_config(root, split="all", allow_test_drives=True))
+        runs.build_datasets(_kitti_config(root, split="all"))
+    allowed, _ = runs.build_datasets(_kitti_config(root, split="all", allow_test_drives=True))
     assert len(allowed) == 3 and f"{TRAIN_DATE}/{TEST_DRIVE}/image_02/data/0000000001.png" in allowed.names
     # A split file naming a test-drive frame is refused too, whatever data.split says.
     listed = tmp_path / "train.txt"
     listed.write_text(f"{TRAIN_DATE}/{TEST_DRIVE}/image_02/data/0000000001.png\n")
     with pytest.raises(ValueError, match="Eigen test drive"):
-        train.build_datasets(_kitti_config(root, split="all", split_file=str(listed)))
+        runs.build_datasets(_kitti_config(root, split="all", split_file=str(listed)))
 
 
 def test_the_split_must_be_known():
@@ -159,7 +159,7 @@ def test_kitti_presets_bound_disparity_to_the_papers_range():
         assert (m.max_disp, m.min_disp) == (0.3, 0.0)
         config = cfg.preset(name)
         config.model.depth_width = 1 / 16
-        depth = train.build_networks(config)["depth"].eval()
+        depth = runs.build_networks(config)["depth"].eval()
         with torch.no_grad():
             disp = depth(torch.rand(1, 3, 64, 64))[0]
         assert disp.min() > 0 and disp.max() < 0.3
@@ -212,7 +212,7 @@ def test_one_moving_threshold_per_protocol():
     assert metrics.KITTI_MOVING_THRESHOLD == 3.0          # the paper's ||M_d|| > 3
     assert metrics.SYNTHETIC_MOVING_THRESHOLD == 0.5      # metres a frame
     from epc import eval as eval_cli
-    from epc.synthetic_eval import PROTOCOL
+    from epc.protocols.synthetic import PROTOCOL
     args = eval_cli.build_parser().parse_args(["segmentation", "--gt", "g", "--checkpoint", "c"])
     assert args.moving_threshold == 3.0 and args.threshold == 0.5
     assert PROTOCOL["moving_threshold"] == 0.5 and "0.5 m" in PROTOCOL["segmentation"]

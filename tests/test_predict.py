@@ -14,11 +14,12 @@ import torch
 from conftest import SHARED
 from test_train import tiny_config
 
-from epc import predict
+from epc import prediction, predict
 from epc.data import io
 from epc.data.kitti import resize_image
 from epc.geometry import invert_transform, pose_vec_to_mat
-from epc.train import load_run, train
+from epc.runs import load_run
+from epc.training import train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(SHARED, "data")
@@ -218,7 +219,7 @@ def test_the_moving_mask_is_the_norm_of_m_d_over_the_threshold(checkpoint, tmp_p
         ones = torch.ones(B, 1, h, w)
         return ParsedMotion(ones, 0.9 * ones, dynamic, dynamic, torch.zeros(B, 2, h, w), ones, ones)
 
-    monkeypatch.setattr(predict, "parse_motion", known_parse)
+    monkeypatch.setattr(prediction, "parse_motion", known_parse)
     frames = tmp_path / "frames"
     frames.mkdir()
     rng = np.random.default_rng(0)

@@ -13,8 +13,9 @@ import pytest
 import torch
 
 from epc import config as cfg
-from epc import train as train_module
-from epc.train import NonFiniteLoss, save_checkpoint, train
+from epc import training as train_module
+from epc.runs import save_checkpoint
+from epc.training import NonFiniteLoss, train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

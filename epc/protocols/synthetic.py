@@ -1,5 +1,5 @@
-"""Evaluation of trained networks on held-out synthetic sequences, all five
-tasks, with the metrics of :mod:`epc.metrics` (the same code as the real
+"""The synthetic protocol: trained networks on held-out synthetic sequences, all
+five tasks, with the metrics of :mod:`epc.metrics` (the same code as the real
 benchmarks) and the trivial baselines beside them.
 
 - depth: KITTI protocol without the Garg crop (the synthetic images have no
@@ -16,9 +16,9 @@ import math
 import numpy as np
 import torch
 
-from . import metrics
-from .geometry import invert_transform
-from .hmp import parse_motion
+from .. import metrics
+from ..geometry import invert_transform
+from ..hmp import parse_motion
 
 DEPTH_CAP = 80.0
 # What eval.json says of the protocol (epc.train's and `epc.eval synthetic`'s).
@@ -36,7 +36,7 @@ def _median_scale(pred, gt):
 
 
 def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_threshold=metrics.SYNTHETIC_MOVING_THRESHOLD):
-    """All metrics of the networks (an epc.inference.Networks, which puts them in eval mode) on a
+    """All metrics of the networks (an epc.runs.Networks, which puts them in eval mode) on a
     SyntheticSnippets dataset. Returns the eval.json layout."""
     depth_acc = metrics.MeanAccumulator()
     flows = _FlowSplits()
@@ -154,3 +154,21 @@ def baselines(train_dataset, test_dataset):
         "odometry": _pooled_ate(test_dataset, identity),
         "segmentation": _pick(confusion.scores(), ("pixel_acc", "mean_acc", "miou", "fwiou")),
     }
+
+
+def print_results(result):
+    """The results table of a synthetic run: the final networks, the baselines and each flow stage's
+    evaluation (the eval.json layout of epc.train)."""
+    rows = [("depth", "abs_rel"), ("depth", "sq_rel"), ("depth", "rmse"), ("depth", "rmse_log"), ("depth", "a1"),
+            ("depth", "a2"), ("depth", "a3"), ("flow", "epe_all"), ("flow", "epe_noc"), ("flow", "epe_occ"),
+            ("odometry", "ate_mean"), ("odometry", "ate_std"), ("segmentation", "pixel_acc"),
+            ("segmentation", "mean_acc"), ("segmentation", "miou"), ("segmentation", "fwiou")]
+    stages = list(result["stages"])
+    shown = [s for s in stages if s.startswith("2_") or s.startswith("3b_")]
+    header = f"{'task':<13}{'metric':<10}{'EPC++':>9}{'baseline':>10}" + "".join(f"{s[:14]:>16}" for s in shown)
+    print("\nHeld-out synthetic evaluation (baselines: train-median depth, zero flow, identity pose, all static)")
+    print(header)
+    print("-" * len(header))
+    for task, metric in rows:
+        cells = "".join(f"{result['stages'][s][task][metric]:>16.4f}" for s in shown)
+        print(f"{task:<13}{metric:<10}{result[task][metric]:>9.4f}{result['baselines'][task][metric]:>10.4f}{cells}")

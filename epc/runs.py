@@ -1,0 +1,192 @@
+"""Runs: the networks and data a configuration describes, checkpoints, and trained runs loaded
+for inference.
+
+    config, nets = load_run("runs/default")                 # a run directory or its checkpoint.pt
+    config, networks = load_networks("runs/default")        # the same, ready to run on images
+    depth = networks.depth(image)                           # (B, 1, h, w), eval mode, no gradient
+
+Checkpoints are written atomically (a temporary file, then a rename): a killed run keeps its last
+good one. A checkpoint holds the whole configuration; :func:`load_checkpoint` refuses one whose
+network shapes or stage list differ from the run that resumes it.
+"""
+import os
+
+import numpy as np
+import torch
+
+from . import config as cfg
+from .data.synthetic import SyntheticSnippets
+from .geometry import pose_vec_to_mat, resize_flow
+from .models import INPUT_MULTIPLE, DepthNet, MotionNet, OptFlowNet
+
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def build_networks(config):
+    m = config.model
+    depth = DepthNet(m.depth_width, m.max_disp, m.min_disp, batch_norm=config.data.stereo,
+                     outputs=2 if config.data.stereo else 1)
+    nets = {"depth": depth, "motion": MotionNet(m.motion_width), "flow": OptFlowNet(m.flow_width)}
+    if config.channels_last:   # oneDNN's native layout: no reorders around every convolution
+        for net in nets.values():
+            net.to(memory_format=torch.channels_last)
+    return nets
+
+
+def build_datasets(config):
+    d = config.data
+    if d.source == "synthetic":
+        cache = os.path.expanduser(d.cache_dir) if d.cache_dir else None
+        common = dict(frames_per_sequence=d.frames_per_sequence, height=d.height, width=d.width, stereo=d.stereo,
+                      cache_dir=cache)
+        return (SyntheticSnippets("train", d.train_sequences, **common),
+                SyntheticSnippets("test", d.test_sequences, **common))
+    from .data.kitti import kitti_training_snippets   # real data: no held-out synthetic evaluation
+    return kitti_training_snippets(d.root, d.height, d.width, split=d.split, split_file=d.split_file,
+                                   allow_test_drives=d.allow_test_drives, stereo=d.stereo), None
+
+
+def save_checkpoint(path, state):
+    """Atomic: a kill during the write leaves the previous checkpoint intact."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(state, tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path):
+    """(state saved by save_checkpoint, its TrainConfig); ValueError naming the file when it is
+    not one (truncated, corrupt, some other file, a configuration this version cannot read)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # pickle / zip errors of a file that is no checkpoint
+        msg = str(e).splitlines()[0] if str(e) else ""
+        raise ValueError(f"{path}: cannot be read as a checkpoint of epc.train ({type(e).__name__}: {msg})") from None
+    missing = [k for k in ("config", "networks") if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise ValueError(f"{path}: cannot be read as a checkpoint of epc.train (it holds no {' or '.join(missing)})")
+    try:
+        return state, cfg.from_dict(state["config"])
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: the checkpoint's configuration cannot be read ({e})") from None
+
+
+def fixed_by_checkpoint(key):
+    """Whether a configuration key (config.flatten) cannot change between a checkpoint and the
+    run that resumes it: the networks' shapes (model.*; data.stereo adds DepthNet's batch norm
+    and second output) and the stage list that the saved stage index points into."""
+    parts = key.split(".")
+    return parts[0] == "model" or key == "data.stereo" or (parts[0] == "stages" and parts[-1] in ("name", "train"))
+
+
+def load_checkpoint(path, config):
+    """The checkpoint's state, refused with a ValueError listing every key that differs where the
+    checkpoint's configuration and this run's must agree."""
+    state, saved = read_checkpoint(path)
+    differences = cfg.differences(saved, config, fixed_by_checkpoint)
+    if differences:
+        raise ValueError(f"{path}: checkpoint was written by an incompatible configuration: "
+                         + "; ".join(f"{key}: checkpoint {old}, this run {new}" for key, old, new in differences))
+    return state
+
+
+def load_run(path):
+    """(config, networks) of a trained run: a run directory or its checkpoint file."""
+    ckpt = os.path.join(path, CHECKPOINT) if os.path.isdir(path) else path
+    if not os.path.exists(ckpt):
+        raise FileNotFoundError(f"{ckpt}: no checkpoint (expected a run directory of epc.train or a checkpoint.pt)")
+    state, config = read_checkpoint(ckpt)
+    nets = build_networks(config)
+    for name, net in nets.items():
+        try:
+            net.load_state_dict(state["networks"][name])
+        except (KeyError, RuntimeError) as error:
+            raise ValueError(f"{ckpt}: the {name} network does not match the saved configuration ({error})") from None
+    return config, nets
+
+
+MIN_SIZE = 32   # as epc.config.validate: four output scales of a 7-level DispNet
+
+
+def parse_size(text):
+    """'HxW' -> (H, W), both positive multiples of 8 and at least 32."""
+    parts = text.lower().replace("*", "x").split("x")
+    try:
+        h, w = (int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--size: expected HxW, e.g. 128x416, got {text!r}") from None
+    if h % INPUT_MULTIPLE or w % INPUT_MULTIPLE or h < MIN_SIZE or w < MIN_SIZE:
+        raise ValueError(f"--size: height and width must be multiples of {INPUT_MULTIPLE} and at least {MIN_SIZE}, "
+                         f"got {h}x{w} (e.g. {max(MIN_SIZE, h // 8 * 8)}x{max(MIN_SIZE, w // 8 * 8)})")
+    return h, w
+
+
+# ----------------------------------------------------------------------------- inference
+
+def load_networks(path, size=None, device="cpu"):
+    """(config, Networks) of an epc.train run directory or checkpoint; ValueError / FileNotFoundError
+    naming the file when it is missing or no compatible checkpoint."""
+    config, nets = load_run(path)
+    return config, Networks(nets, size or (config.data.height, config.data.width), device)
+
+
+class Networks:
+    """DepthNet, MotionNet and OptFlowNet of a run; inputs (3, h, w) or (B, 3, h, w) at ``size``."""
+
+    def __init__(self, nets, size, device="cpu"):
+        self.nets = {k: v.to(device).eval() for k, v in nets.items()}
+        self.size, self.device = tuple(int(s) for s in size), torch.device(device)
+
+    def _x(self, image):
+        x = image[None] if image.dim() == 3 else image
+        if tuple(x.shape[-2:]) != self.size:
+            raise ValueError(f"input of {tuple(x.shape[-2:])}, the networks run at {self.size}")
+        return x.to(self.device)
+
+    @torch.no_grad()
+    def depth(self, image):
+        """(B, 1, h, w) depth (1 / finest disparity), network scale."""
+        return (1.0 / self.nets["depth"](self._x(image))[0][:, :1]).float().cpu()
+
+    @torch.no_grad()
+    def flows(self, image1, image2):
+        """(forward F_{1->2}, backward F_{2->1}), each (B, 2, h, w) in network pixels."""
+        fw, bw = self.nets["flow"](self._x(image1), self._x(image2), both_directions=True)
+        return fw[0].float().cpu(), bw[0].float().cpu()
+
+    @torch.no_grad()
+    def poses(self, target, prev, nxt):
+        """(B, 2, 4, 4) float64: T_{t->t-1}, T_{t->t+1} of MotionNet on (t, t-1, t+1)."""
+        vec = self.nets["motion"](torch.cat([self._x(target), self._x(prev), self._x(nxt)], 1)).float().cpu()
+        return torch.stack([pose_vec_to_mat(vec[:, k]) for k in range(2)], 1).double()
+
+    def flow_at(self, sample, size):
+        """Flow target -> next source of a dataset sample, (H, W, 2) numpy at ``size`` (vectors scaled)."""
+        fw, _ = self.flows(sample["target"], sample["sources"][-1])
+        return resize_flow(fw, tuple(size))[0].permute(1, 2, 0).double().numpy()
+
+    def trajectory(self, samples):
+        """Camera-to-world poses (N, 4, 4) of the frames of consecutive 3-frame snippets (t-1, t, t+1):
+        P_0 = I, P_{t+1} = P_t inv(T_{t->t+1}); the first step is inv(T_{1->0}) of the first snippet.
+        N = number of snippets + 2."""
+        steps = []
+        for n, s in enumerate(samples):
+            T = self.poses(s["target"], s["sources"][0], s["sources"][1])[0].numpy()
+            if n == 0:
+                steps.append(np.linalg.inv(T[0]))
+            steps.append(T[1])
+        chain = [np.eye(4)]
+        for T in steps:
+            chain.append(chain[-1] @ np.linalg.inv(T))
+        return np.stack(chain)
+
+
+def resize_map(x, size):
+    """(h, w) numpy / (1, 1, h, w) tensor map -> (H, W) float64 numpy, bilinear."""
+    t = torch.as_tensor(np.asarray(x, np.float64)) if not torch.is_tensor(x) else x.double()
+    t = t.reshape(1, 1, *t.shape[-2:])
+    return torch.nn.functional.interpolate(t, size=tuple(size), mode="bilinear", align_corners=False)[0, 0].numpy()
