@@ -265,7 +265,7 @@ def _ckpt_sceneflow(args):
 
 def _ckpt_make3d_pairs(args):
     """(name, GT grid, depth of the 2:1 centre crop) on root/Test134 + root/Gridlaserdata (needs scipy)."""
-    from epc.data.kitti import resize_image
+    from epc.data.base import resize_image, to_chw as _chw
     from epc.data.other import Make3D
 
     nets = _networks(args)
@@ -275,12 +275,6 @@ def _ckpt_make3d_pairs(args):
         crop = ev.make3d_crop_image(s["target"].permute(1, 2, 0).numpy())
         x = _chw(resize_image(crop, *nets.size))
         yield name, s["depth_gt"][0].double().numpy(), nets.depth(x)[0, 0].double().numpy()
-
-
-def _chw(img):
-    import torch
-
-    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 from .data import io
-from .data.kitti import resize_image
+from .data.base import resize_image
 from .data.other import DEFAULT_FOV_DEG, IMAGE_EXTENSIONS, intrinsics_from_fov
 from .evaluate import KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD
 from .geometry import scale_intrinsics

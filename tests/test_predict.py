@@ -16,7 +16,7 @@ from test_train import tiny_config
 
 from epc import predict
 from epc.data import io
-from epc.data.kitti import resize_image
+from epc.data.base import resize_image
 from epc.geometry import invert_transform, pose_vec_to_mat
 from epc.train import load_run, train
 

@@ -33,17 +33,14 @@ Example::
 import hashlib
 import os
 import re
-import warnings
 
-import cv2
 import numpy as np
 import torch
 
-from .. import geometry
 from . import io
+from .base import SnippetDataset, to_map
 
-__all__ = ["split_path", "scale_intrinsics", "resize_image", "KittiRawSnippets", "kitti_training_snippets",
-           "KittiFlow", "KittiOdometry"]
+__all__ = ["split_path", "KittiRawSnippets", "kitti_training_snippets", "KittiFlow", "KittiOdometry"]
 
 SPLITS_DIR = os.path.join(os.path.dirname(__file__), "splits")
 _STEREO_PARTNER = {0: 1, 1: 0, 2: 3, 3: 2}
@@ -59,157 +56,6 @@ def split_path(name, filename):
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such split list shipped with epc")
     return path
-
-
-# ---------------------------------------------------------------------------------------------
-# Helpers shared by all loaders (epc.data.other uses them too)
-# ---------------------------------------------------------------------------------------------
-
-def scale_intrinsics(K, orig_size, new_size):
-    """K (3, 3) of an image of orig_size (H, W) rescaled to new_size (H, W): fx, cx by
-    W_new / W_orig; fy, cy by H_new / H_orig. Returns a float64 copy."""
-    K = torch.as_tensor(np.asarray(K, dtype=np.float64))
-    return geometry.scale_intrinsics(K, new_size[1] / orig_size[1], new_size[0] / orig_size[0]).numpy()
-
-
-def resize_image(img, height, width):
-    """(H, W, C) image resized to (height, width): cv2.INTER_AREA when shrinking both axes,
-    cv2.INTER_LINEAR otherwise; returned unchanged if height/width are None or equal."""
-    if height is None or width is None or img.shape[:2] == (height, width):
-        return img
-    shrink = height <= img.shape[0] and width <= img.shape[1]
-    out = cv2.resize(img, (int(width), int(height)),
-                     interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    return out.reshape(int(height), int(width), *img.shape[2:])
-
-
-def _chw(img):
-    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
-
-
-def _map(a, dtype=None):
-    """(H, W) or (H, W, C) numpy array -> (C, H, W) tensor."""
-    a = np.asarray(a)
-    if a.ndim == 2:
-        a = a[..., None]
-    t = _chw(a)
-    return t if dtype is None else t.to(dtype)
-
-
-class SnippetDataset(torch.utils.data.Dataset):
-    """Base class: entries of file paths -> sample dicts (see the module docstring).
-
-    An entry is a dict with "target" (path), "sources" (list of paths), "K" (3, 3) at the stored
-    resolution or None (then ``self._default_K(orig_size)``), optional "right" (path) and
-    "baseline" (float), "gt" (dict of key -> (loader name, path)) and "extra" (dict of
-    tensors). Subclasses build entries and call ``self._finish(entries, candidates)``.
-    """
-
-    def __init__(self, height, width, stereo=False, skip_bad=False, verify=False):
-        if (height is None) != (width is None):
-            raise ValueError("give both height and width, or neither (keep the stored size)")
-        self.height = None if height is None else int(height)
-        self.width = None if width is None else int(width)
-        self.stereo = bool(stereo)
-        self.skip_bad = bool(skip_bad)
-        self.verify = bool(verify)
-        self.entries = []
-        self.names = []
-        self.skipped = 0
-        self.skipped_reasons = []
-
-    # -- building ------------------------------------------------------------------------
-    def _entry_files(self, entry):
-        files = [entry["target"], *entry["sources"]]
-        if self.stereo:
-            files.append(entry["right"])
-        files += [p for _, p in entry.get("gt", {}).values()]
-        return files
-
-    def _check(self, entry):
-        for path in self._entry_files(entry):
-            if not os.path.isfile(path):
-                raise FileNotFoundError(f"{path}: no such file")
-        if self.verify:
-            self._load(entry)
-
-    def _reject(self, error):
-        if not self.skip_bad:
-            raise error
-        self.skipped += 1
-        self.skipped_reasons.append(str(error))
-
-    def _finish(self, candidates):
-        """candidates: iterable of (name, entry or an exception to reject)."""
-        for name, entry in candidates:
-            if isinstance(entry, Exception):
-                self._reject(entry)
-                continue
-            try:
-                self._check(entry)
-            except (FileNotFoundError, io.DataFileError) as e:
-                self._reject(e)
-                continue
-            self.entries.append(entry)
-            self.names.append(name)
-        if self.skipped:
-            warnings.warn(f"{type(self).__name__}: skipped {self.skipped} bad sample(s) "
-                          f"(skip_bad=True); first: {self.skipped_reasons[0]}", stacklevel=3)
-
-    # -- loading -------------------------------------------------------------------------
-    def _default_K(self, orig_size, entry):
-        raise NotImplementedError
-
-    def __len__(self):
-        return len(self.entries)
-
-    def _image(self, path, orig_size):
-        img = io.read_image(path)
-        if orig_size is not None and img.shape[:2] != orig_size:
-            raise io.DataFileError(path, f"image size {img.shape[:2]} differs from the target "
-                                         f"frame's {orig_size}")
-        return img
-
-    def _load(self, entry):
-        target = self._image(entry["target"], None)
-        orig = target.shape[:2]
-        H, W = (self.height, self.width) if self.height is not None else orig
-        sample = {"target": _chw(resize_image(target, H, W))}
-        sources = [resize_image(self._image(p, orig), H, W) for p in entry["sources"]]
-        sample["sources"] = torch.stack([_chw(s) for s in sources]) if sources else \
-            torch.zeros(0, 3, H, W)
-        K = entry["K"] if entry.get("K") is not None else self._default_K(orig, entry)
-        sample["K"] = torch.from_numpy(scale_intrinsics(K, orig, (H, W))).float()
-        if self.stereo:
-            sample["target_right"] = _chw(resize_image(self._image(entry["right"], orig), H, W))
-            sample["baseline"] = torch.tensor(entry["baseline"], dtype=torch.float32)
-        sample["orig_size"] = torch.tensor(orig, dtype=torch.int64)
-        for key, (kind, path) in entry.get("gt", {}).items():
-            sample.update(self._load_gt(key, kind, path, entry))
-        sample.update(entry.get("extra", {}))
-        return sample
-
-    def _load_gt(self, key, kind, path, entry):
-        if kind == "flow_png":
-            flow, valid = io.read_kitti_flow_png(path)
-            return {f"{key}_gt": _map(flow), f"{key}_valid": _map(valid)}
-        if kind == "disp_png":
-            disp, valid = io.read_kitti_disparity_png(path)
-            return {f"{key}_gt": _map(disp), f"{key}_valid": _map(valid)}
-        if kind == "obj_map":
-            img = io._imread(path, cv2.IMREAD_UNCHANGED)
-            if img.ndim == 3:
-                img = img[..., 0]
-            return {key: _map(img.astype(np.int64)),
-                    "moving_gt": _map((img > 0).astype(np.float32))}
-        if kind == "mask_png":
-            return {key: _map(io.read_png_mask(path))}
-        if kind == "flo":
-            return {key: _map(io.read_flo(path))}
-        raise ValueError(f"unknown ground-truth kind {kind!r}")
-
-    def __getitem__(self, i):
-        return self._load(self.entries[i])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -452,7 +298,7 @@ class KittiRawSnippets(SnippetDataset):
         sample = super()._load(entry)
         if "velo" in entry:
             H0, W0 = (int(x) for x in sample["orig_size"])
-            sample["depth_gt"] = _map(self._depth_gt(entry, W0, H0))
+            sample["depth_gt"] = to_map(self._depth_gt(entry, W0, H0))
         return sample
 
     def _depth_gt(self, entry, W0, H0):

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from . import io
-from .kitti import SnippetDataset, _chw, _map, resize_image, scale_intrinsics
+from .base import SnippetDataset, resize_image, scale_intrinsics, to_chw, to_map
 
 __all__ = ["DEFAULT_FOV_DEG", "intrinsics_from_fov", "Sintel", "Make3D", "FrameFolderSnippets",
            "VideoSnippets"]
@@ -180,7 +180,7 @@ class Make3D(_FovDefault, SnippetDataset):
         if grid.ndim != 3 or grid.shape[2] < 4:
             raise io.DataFileError(path, f"Position3DGrid has shape {grid.shape}, expected "
                                          f"(55, 305, 4)")
-        return {key: _map(grid[:, :, 3].astype(np.float32))}
+        return {key: to_map(grid[:, :, 3].astype(np.float32))}
 
     def _load(self, entry):
         sample = super()._load(entry)
@@ -255,6 +255,6 @@ class VideoSnippets(_FovDefault, torch.utils.data.Dataset):
     def __getitem__(self, i):
         if not 0 <= i < len(self):
             raise IndexError(i)
-        f = lambda j: _chw(self.frames[j].astype(np.float32) / 255.0)  # noqa: E731
+        f = lambda j: to_chw(self.frames[j].astype(np.float32) / 255.0)  # noqa: E731
         return {"target": f(i + 1), "sources": torch.stack([f(i), f(i + 2)]), "K": self.K.clone(),
                 "orig_size": torch.tensor(self.orig_size, dtype=torch.int64)}
