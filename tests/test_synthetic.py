@@ -2,7 +2,7 @@ import pytest
 import torch
 
 import epc_ops
-from epc.data import synthetic
+from epc.data.synthetic import render as synthetic  # the renderer reads RENDER_THREADS
 from epc.data.synthetic import SyntheticSnippets, render_sequence
 from epc.geometry import invert_transform
 

@@ -1,6 +1,7 @@
 """Non-KITTI datasets: MPI-Sintel, Make3D, and a plain folder of frames or a video file.
 
-Same sample layout, error and skip_bad rules as epc.data.kitti (see its module docstring).
+Same sample layout, error and skip_bad rules as every loader (epc.data.base; epc.data.kitti's
+module docstring has the details).
 
 Default intrinsics: where a dataset stores none and no K is given, K comes from a horizontal
 field of view (DEFAULT_FOV_DEG = 75 degrees): fx = fy = W / (2 tan(fov / 2)), cx = W / 2,

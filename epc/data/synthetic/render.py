@@ -1,10 +1,8 @@
-"""A procedural driving world with exact ground truth: the built-in default data.
+"""The renderer of the synthetic world (epc.data.synthetic.world): images with exact ground truth.
 
-A camera drives along a road (ground plane with lane markings) between building
-facades at varying distances, past parked cars and poles, among independently
-moving cars, under a far sky. Textures are fixed to surfaces (multi-scale value
-noise, stripes, per-object colours; object-local, so they move with the moving
-cars) with Lambert shading, so photometric matching works.
+Textures are fixed to surfaces (multi-scale value noise, stripes, per-object colours;
+object-local, so they move with the moving cars) with Lambert shading, so photometric matching
+works.
 
 Everything is ray-cast with vectorised numpy (and a few torch calls): the ground
 analytically, every box (buildings, cars, poles) with the slab test restricted to
@@ -23,10 +21,6 @@ a shared machine). The output is deterministic for a seed (and independent of th
 count) and cached by every generation parameter plus CACHE_VERSION. At 128x416 with 2 x 2
 supersampling it renders 53-60 frames/s on the quiet 2-core machine (README, Data, has the
 measurements).
-
-World frame: x right, y down, z forward at the start; the ground is y = +1.65 m
-(KITTI's camera height). Camera-to-world poses; intrinsics KITTI-like scaled to
-the resolution (fx = 0.58 W, fy = 1.92 H, centre at the image centre).
 """
 import contextlib
 import hashlib
@@ -38,90 +32,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-CAMERA_HEIGHT = 1.65
-STEREO_BASELINE = 0.54
-SKY_DEPTH = 1000.0           # depth of sky pixels (finite, beyond every evaluation cap)
-ROAD_HALF_WIDTH = 4.0
-LANE_X = 1.75                # the camera drives in the right lane
-GROUND_ID, SKY_ID = 0, -1
+from .world import (CAMERA_HEIGHT, GROUND_ID, ROAD_HALF_WIDTH, SKY_DEPTH, SKY_ID, STEREO_BASELINE, WorldOptions,
+                    intrinsics, make_world)
 
+_F = np.float32
 
-@dataclass
-class WorldOptions:
-    """Generation parameters (all part of the cache key)."""
-
-    speed_range: tuple = (0.5, 1.5)      # metres per frame
-    max_yaw_deg: float = 2.5              # gentle turns
-    num_moving_cars: int = 4
-    supersampling: int = 2                # s x s samples per pixel for the images (odd s: the centre one is the GT)
-    stereo: bool = True
-
-
-@dataclass
-class Box:
-    lo: np.ndarray      # (3,) min corner at frame 0 (world)
-    hi: np.ndarray      # (3,) max corner at frame 0
-    colour: np.ndarray  # (3,)
-    kind: str           # "building", "car", "pole"
-    velocity: np.ndarray  # (3,) metres per frame (zeros for static)
-
-
-def make_world(seed, num_frames, options):
-    rng = np.random.default_rng(seed)
-    # Camera path: smoothly varying speed and yaw.
-    phase, period = rng.uniform(0, 2 * math.pi), rng.uniform(40, 90)
-    lo_s, hi_s = options.speed_range
-    speeds = lo_s + (hi_s - lo_s) * (0.5 + 0.5 * np.sin(2 * math.pi * np.arange(num_frames) / rng.uniform(30, 80) + rng.uniform(0, 6)))
-    yaws = math.radians(options.max_yaw_deg) * np.sin(2 * math.pi * np.arange(num_frames) / period + phase)
-    positions = np.zeros((num_frames, 3))
-    positions[0] = (LANE_X, 0.0, 0.0)
-    for i in range(1, num_frames):
-        positions[i] = positions[i - 1] + speeds[i - 1] * np.array([math.sin(yaws[i - 1]), 0.0, math.cos(yaws[i - 1])])
-    poses = np.zeros((num_frames, 4, 4))
-    for i, (p, yaw) in enumerate(zip(positions, yaws)):
-        c, s = math.cos(yaw), math.sin(yaw)
-        poses[i, :3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
-        poses[i, :3, 3] = p
-        poses[i, 3, 3] = 1
-    z_end = positions[-1, 2] + 150
-    boxes = []
-    for side in (-1, 1):
-        z = -30.0
-        while z < z_end:          # building blocks with gaps, at varying setbacks
-            length = rng.uniform(8, 22)
-            face = ROAD_HALF_WIDTH + rng.uniform(2.5, 9)
-            height = rng.uniform(5, 16)
-            x0, x1 = (face, face + 8) if side > 0 else (-face - 8, -face)
-            boxes.append(Box(np.array([x0, CAMERA_HEIGHT - height, z]), np.array([x1, CAMERA_HEIGHT, z + length]),
-                             rng.uniform(0.25, 0.85, 3), "building", np.zeros(3)))
-            z += length + rng.uniform(0, 6)
-        z = rng.uniform(0, 10)
-        while z < z_end:          # parked cars
-            x = side * (ROAD_HALF_WIDTH + 0.9)
-            boxes.append(Box(np.array([x - 0.9, CAMERA_HEIGHT - 1.5, z]), np.array([x + 0.9, CAMERA_HEIGHT, z + 4.2]),
-                             rng.uniform(0.1, 0.9, 3), "car", np.zeros(3)))
-            z += 4.2 + rng.uniform(3, 25)
-        z = rng.uniform(0, 15)
-        while z < z_end:          # poles
-            x = side * (ROAD_HALF_WIDTH + 1.8)
-            boxes.append(Box(np.array([x - 0.12, CAMERA_HEIGHT - 5.5, z]), np.array([x + 0.12, CAMERA_HEIGHT, z + 0.24]),
-                             np.array([0.55, 0.55, 0.6]), "pole", np.zeros(3)))
-            z += rng.uniform(12, 30)
-    for k in range(options.num_moving_cars):   # moving cars: same direction (right lane) or oncoming (left)
-        oncoming = k % 2 == 1
-        x = -LANE_X if oncoming else LANE_X + rng.uniform(-0.3, 0.3)
-        z = rng.uniform(10, 45) + (30 if oncoming else 0)
-        v = -rng.uniform(0.4, 1.2) if oncoming else rng.uniform(0.2, 1.8)
-        boxes.append(Box(np.array([x - 0.9, CAMERA_HEIGHT - 1.5, z]), np.array([x + 0.9, CAMERA_HEIGHT, z + 4.2]),
-                         rng.uniform(0.1, 0.95, 3), "car", np.array([0.0, 0.0, v])))
-    return poses, boxes
-
-
-def intrinsics(height, width):
-    return torch.tensor([[0.58 * width, 0, 0.5 * width], [0, 1.92 * height, 0.5 * height], [0, 0, 1.0]])
-
-
-# ----------------------------------------------------------------------------- ray casting
+# ----------------------------------------------------------------------------- textures
 
 TEXTURE_SIZE = 512  # power of two: lookups wrap with a bit mask
 _LATTICE = 64       # value-noise lattice period (cells): the texture tiles seamlessly
@@ -170,6 +86,8 @@ def _texture(seed):
     return _TEXTURES[seed]
 
 
+# ----------------------------------------------------------------------------- ray casting
+
 @dataclass
 class Hits:
     """Pixel-centre ground truth of a view, (H, W) numpy arrays."""
@@ -206,7 +124,6 @@ class View:
 
 
 TOP_FACE = 1 << 30
-_F = np.float32
 
 
 def _upright(pose):
@@ -236,7 +153,8 @@ def _remainder(a, period, inverse=None):
     return a - q
 
 
-def cast(pose, K, height, width, lo, hi, boxes, scale=1):
+def cast(pose: np.ndarray, K: np.ndarray, height: int, width: int, lo: np.ndarray, hi: np.ndarray,
+         boxes: tuple[np.ndarray, np.ndarray], scale: int = 1) -> View:
     """Casts one ray per sample of an upright camera (pose (4, 4), intrinsics K, numpy float32):
     a :class:`View` of the scale x scale denser grid for scale > 1 (supersampling).
 
@@ -331,7 +249,8 @@ _EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ 
 _CORNER_BITS = np.array([[(k >> 2) & 1, (k >> 1) & 1, k & 1] for k in range(8)], dtype=bool)
 
 
-def screen_rectangles(lo, hi, pose, K, height, width, near=0.1, max_depth=SKY_DEPTH):
+def screen_rectangles(lo: np.ndarray, hi: np.ndarray, pose: np.ndarray, K: np.ndarray, height: int, width: int,
+                      near: float = 0.1, max_depth: float = SKY_DEPTH) -> tuple[np.ndarray, np.ndarray]:
     """(box indices (V,), rectangles (V, 4) as r0, r1, c0, c1) of the boxes in view: the pixel
     rectangle covered by each box's projection after clipping it at the near plane, with a
     margin. All boxes at once (numpy float32; pose (4, 4) and K numpy)."""
@@ -357,6 +276,8 @@ def screen_rectangles(lo, hi, pose, K, height, width, near=0.1, max_depth=SKY_DE
     index = np.flatnonzero(visible)
     return index, np.stack([r0, r1, c0, c1], 1).astype(np.int64)[index]
 
+
+# ----------------------------------------------------------------------------- shading
 
 SUN = torch.tensor([0.35, -0.85, 0.4]) / math.sqrt(0.35 ** 2 + 0.85 ** 2 + 0.4 ** 2)
 _LAMBERT = (0.45 + 0.55 * SUN.abs()).numpy()   # diffuse light of x, y, z facing faces (0.45 + 0.55 |n . sun|)
@@ -577,7 +498,8 @@ def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, flow, occlusion=N
     np.logical_not(visible, out=occlusion[0], casting="unsafe")
 
 
-def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
+def render_sequence(seed: int, num_frames: int, height: int, width: int, cache_dir: str | None = None,
+                    **options) -> dict[str, torch.Tensor]:
     """Renders a sequence of the synthetic world with exact ground truth.
 
     Args:
@@ -666,53 +588,7 @@ def render_sequence(seed, num_frames, height, width, cache_dir=None, **options):
     return out
 
 
-# ----------------------------------------------------------------------------- snippets
-
-TRAIN_SEED_BASE, TEST_SEED_BASE = 0, 1_000_000   # disjoint worlds for training and testing
-
-
-class SyntheticSnippets(torch.utils.data.Dataset):
-    """3-frame snippets (target = middle frame) of rendered sequences.
-
-    Items have the layout of the real-data loaders: ``target`` (3,H,W), ``sources`` (2,3,H,W)
-    (previous, next), ``K`` (3,3), with stereo ``target_right`` (3,H,W) and ``baseline``; and
-    the ground truth: ``depth_gt`` (1,H,W), ``flow_gt`` (2,H,W) target -> next frame,
-    ``occlusion_gt`` (1,H,W) of that flow, ``moving_gt`` (1,H,W), ``poses`` (3,4,4)
-    camera-to-world of the three frames, ``sequence`` and ``frame`` indices.
-    Train and test worlds come from disjoint seeds.
-    """
-
-    def __init__(self, split="train", num_sequences=4, frames_per_sequence=20, height=128, width=416, stereo=False,
-                 cache_dir=None, **options):
-        if split not in ("train", "test"):
-            raise ValueError(f"SyntheticSnippets: split must be 'train' or 'test', got {split!r}")
-        if frames_per_sequence < 3:
-            raise ValueError(f"SyntheticSnippets: frames_per_sequence must be >= 3, got {frames_per_sequence}")
-        base = TRAIN_SEED_BASE if split == "train" else TEST_SEED_BASE
-        self.stereo = stereo
-        self.sequences = [render_sequence(base + k, frames_per_sequence, height, width, cache_dir=cache_dir,
-                                          stereo=stereo, **options) for k in range(num_sequences)]
-        self.index = [(k, i) for k in range(num_sequences) for i in range(1, frames_per_sequence - 1)]
-
-    def __len__(self):
-        return len(self.index)
-
-    def __getitem__(self, n):
-        k, i = self.index[n]
-        seq = self.sequences[k]
-        item = {
-            "target": seq["images"][i], "sources": torch.stack([seq["images"][i - 1], seq["images"][i + 1]]),
-            "K": seq["K"], "depth_gt": seq["depth"][i], "flow_gt": seq["flow_forward"][i],
-            "occlusion_gt": seq["occlusion"][i], "moving_gt": seq["moving_mask"][i], "poses": seq["poses"][i - 1:i + 2],
-            "sequence": torch.tensor(k), "frame": torch.tensor(i),
-        }
-        if self.stereo:
-            item["target_right"] = seq["images_right"][i]
-            item["baseline"] = seq["baseline"]
-        return item
-
-
-def benchmark(height=128, width=416, frames=20, **options):
+def benchmark(height: int = 128, width: int = 416, frames: int = 20, **options) -> tuple[float, float]:
     """(wall-clock, CPU-time) frames per second of render_sequence (no cache), in this process.
     On a shared machine the CPU-time figure is the one to compare with an idle machine's."""
     import time
@@ -722,10 +598,3 @@ def benchmark(height=128, width=416, frames=20, **options):
     render_sequence(1, frames, height, width, **options)
     return frames / (time.perf_counter() - start), frames / (time.process_time() - cpu)
 
-
-if __name__ == "__main__":
-    for ss in (2, 1):
-        for stereo in (False, True):
-            wall, cpu = benchmark(supersampling=ss, stereo=stereo)
-            print(f"render_sequence 128x416, supersampling {ss}x{ss}, stereo {stereo}, {RENDER_THREADS} threads: "
-                  f"{wall:.1f} frames/s ({cpu:.1f} per CPU second)")

@@ -1,0 +1,48 @@
+"""SyntheticSnippets: the synthetic world as a torch Dataset of 3-frame snippets."""
+import torch
+
+from .render import render_sequence
+
+TRAIN_SEED_BASE, TEST_SEED_BASE = 0, 1_000_000   # disjoint worlds for training and testing
+
+
+class SyntheticSnippets(torch.utils.data.Dataset):
+    """3-frame snippets (target = middle frame) of rendered sequences.
+
+    Items have the layout of the real-data loaders: ``target`` (3,H,W), ``sources`` (2,3,H,W)
+    (previous, next), ``K`` (3,3), with stereo ``target_right`` (3,H,W) and ``baseline``; and
+    the ground truth: ``depth_gt`` (1,H,W), ``flow_gt`` (2,H,W) target -> next frame,
+    ``occlusion_gt`` (1,H,W) of that flow, ``moving_gt`` (1,H,W), ``poses`` (3,4,4)
+    camera-to-world of the three frames, ``sequence`` and ``frame`` indices.
+    Train and test worlds come from disjoint seeds.
+    """
+
+    def __init__(self, split: str = "train", num_sequences: int = 4, frames_per_sequence: int = 20, height: int = 128,
+                 width: int = 416, stereo: bool = False, cache_dir: str | None = None, **options):
+        if split not in ("train", "test"):
+            raise ValueError(f"SyntheticSnippets: split must be 'train' or 'test', got {split!r}")
+        if frames_per_sequence < 3:
+            raise ValueError(f"SyntheticSnippets: frames_per_sequence must be >= 3, got {frames_per_sequence}")
+        base = TRAIN_SEED_BASE if split == "train" else TEST_SEED_BASE
+        self.stereo = stereo
+        self.sequences = [render_sequence(base + k, frames_per_sequence, height, width, cache_dir=cache_dir,
+                                          stereo=stereo, **options) for k in range(num_sequences)]
+        self.index = [(k, i) for k in range(num_sequences) for i in range(1, frames_per_sequence - 1)]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, n: int) -> dict:
+        k, i = self.index[n]
+        seq = self.sequences[k]
+        item = {
+            "target": seq["images"][i], "sources": torch.stack([seq["images"][i - 1], seq["images"][i + 1]]),
+            "K": seq["K"], "depth_gt": seq["depth"][i], "flow_gt": seq["flow_forward"][i],
+            "occlusion_gt": seq["occlusion"][i], "moving_gt": seq["moving_mask"][i], "poses": seq["poses"][i - 1:i + 2],
+            "sequence": torch.tensor(k), "frame": torch.tensor(i),
+        }
+        if self.stereo:
+            item["target_right"] = seq["images_right"][i]
+            item["baseline"] = seq["baseline"]
+        return item
+
