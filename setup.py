@@ -1,9 +1,9 @@
-"""Builds the C++ extension epc_ops._C (see README, "Building").
+"""Builds the C++ extension epc_ops._C (see README, "Set-up", and docs/operators.md).
 
 Environment variables:
   EPC_PORTABLE=1   no -march=native (for a binary that must run on other CPUs)
   EPC_SANITIZE=1   AddressSanitizer + UndefinedBehaviorSanitizer build (-O1 -g), for
-                   .ci/sanitize; it needs the ASan runtime preloaded (README, "Hardening")
+                   .ci/sanitize; it needs the ASan runtime preloaded (docs/operators.md, "Determinism, memory, sanitizers")
   EIGEN_INCLUDE_DIR  where Eigen lives, if not /usr/include/eigen3
 """
 import glob

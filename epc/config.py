@@ -71,12 +71,8 @@ def algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, rou
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
-    # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores (11 min 40 s measured on this
-    # machine kind's slower, AMX-less CPU, about 14 in its slower hours; 2,200 stage-1 steps), with two measured
-    # departures (README, "Training"): lambda_ds 0.01, since on the mean-normalised disparity the paper's
-    # 1 flattens the depth to a constant (0.1 and 1: abs_rel 0.515-0.518, the median-scaled constant's);
-    # lambda_mc 0 in the rounds, since 400 flow steps leave a flow worse than zero flow and L_mc pulls
-    # depth and pose onto it (round 1: abs_rel 0.271 -> 0.289, ATE 0.033 -> 0.113; without: 0.259, 0.035).
+    # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with two measured departures,
+    # lambda_ds 0.01 and lambda_mc 0 in the rounds (docs/method.md, section 6; numbers in docs/results.md).
     stages: List[StageConfig] = field(default_factory=lambda: algorithm1(2200, 400, 70, 70, ds=0.01, mc=0.0))
     # L_vs(D) where no flow exists (stage 1): "min" = per-pixel minimum over the sources (monodepth2),
     # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see

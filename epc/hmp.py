@@ -2,7 +2,7 @@
 
 Given the depths of the target and a source frame, the optical flow both ways,
 the intrinsics and the camera motion, it splits every target pixel into rigid
-background, moving object or occluded (method.md, "Geometry"):
+background, moving object or occluded (docs/method.md, section 3):
 
     phi(p | D)  = D(p) K^-1 h(p)                         back-projection
     p_st        = pi(K T phi(p_t | D_t))                 rigid correspondence, epc_ops.rigid_flow
@@ -40,7 +40,7 @@ class ParsedMotion:
 
 def channel_norm(v):
     """The Euclidean norm over dim 1, keepdim: (B, C, H, W) -> (B, 1, H, W). A sum of squares, not
-    torch.linalg.vector_norm (20x slower over dim 1 on this CPU: 18 ms a call at 128x416); the
+    torch.linalg.vector_norm (20x slower over dim 1 on a 2-core Intel Xeon: 18 ms a call at 128x416); the
     clamp keeps the gradient finite (zero) where v is exactly 0, as on occluded pixels."""
     return (v * v).sum(1, keepdim=True).clamp_min(1e-24).sqrt()
 

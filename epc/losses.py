@@ -1,4 +1,4 @@
-"""The losses of EPC++ (method.md, "Losses"), built on the HMP and epc_ops.
+"""The losses of EPC++ (docs/method.md, section 4), built on the HMP and epc_ops.
 
 Normalisations the paper leaves open, chosen as the peers do:
   * every masked sum is divided by the mask's sum (``masked_mean``), so a loss
@@ -39,7 +39,7 @@ def structural_cost(image, synthesized, beta=BETA):
     """s(I, I^) = (1 - beta) |I - I^| + beta (1 - SSIM(I, I^)) / 2, mean over channels: (B, 1, H, W).
     SSIM over 3x3 windows (reflection padding, C1 = 0.01^2, C2 = 0.03^2, clamped to [0, 1]); one C++
     operator, epc_ops.structural_cost: forward+backward 2.6-5.8x monodepth2's PyTorch SSIM, and
-    accurate to float32 rounding where that formula is not (README, "Operators", "Benchmark")."""
+    accurate to float32 rounding where that formula is not (docs/operators.md, "Accuracy" and "Benchmark")."""
     return epc_ops.structural_cost(image, synthesized, beta)
 
 
@@ -136,7 +136,7 @@ class LossTerms:
 def _pyramid(image, num_scales):
     """The image at 1, 1/2, ..., 1/2^(num_scales-1) of its size, each pixel the mean of the ones it
     covers (area interpolation; for sides divisible by 2^s that is avg_pool2d, the same numbers
-    at twice the speed on this CPU)."""
+    at twice the speed on a 2-core Intel Xeon)."""
     H, W = image.shape[2:]
     out = [image]
     for s in range(1, num_scales):
@@ -194,7 +194,7 @@ def rigid_view_synthesis_without_flow(image, sources, depth, K, poses_ts, reproj
 
 def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_st, poses_ts, K, weights,
                    alpha_s=0.0, stereo=None, reprojection="inside_mean"):
-    """All loss terms of one batch of snippets, and the weighted total (method.md's full loss).
+    """All loss terms of one batch of snippets, and the weighted total (docs/method.md, section 4).
 
     Args:
         target: (B, 3, H, W) I_t. sources: list of (B, 3, H, W) I_s.

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from .data import io
-from .data.kitti import resize_image
+from .data.base import resize_image
 from .data.other import IMAGE_EXTENSIONS, intrinsics_from_fov
 from .geometry import resize_flow, scale_intrinsics
 from .hmp import parse_motion

@@ -125,7 +125,7 @@ MAX_SKIPPED_STEPS = 20   # bf16 updates skipped for non-finite gradients before 
 def non_finite_gradients(nets, trainable):
     """Names of the trainable parameters whose gradient holds NaN or inf. First one fused pass
     over all gradients (GradScaler's check, which multiplies them by 1: values unchanged): 3.8 ms
-    against 28 ms for one isfinite per parameter on this CPU, 10% of a default-run stage-1 step.
+    against 28 ms for one isfinite per parameter on a 2-core Intel Xeon, 10% of a default-run stage-1 step.
     The names are looked up only when it finds something."""
     named = [(f"{n}.{name}", p.grad) for n in trainable for name, p in nets[n].named_parameters()
              if p.grad is not None]
@@ -159,7 +159,7 @@ def stage_networks(nets, stage):
 
 
 def make_optimizer(nets, trainable, stage):
-    # fused: one kernel over all parameters, 3.5x faster than the per-tensor loop on this CPU
+    # fused: one kernel over all parameters, 3.5x faster than the per-tensor loop on a 2-core Intel Xeon
     # (29 against 103 ms a step for DepthNet + MotionNet at width 1).
     return torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=stage.lr, betas=(0.9, 0.999),
                             fused=True)

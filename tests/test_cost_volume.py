@@ -5,7 +5,7 @@ import epc_ops
 
 
 def explicit_cost_volume(f1, f2, d):
-    """ops.md's formula, one entry at a time."""
+    """docs/operators.md's formula, one entry at a time."""
     B, C, H, W = f1.shape
     D = 2 * d + 1
     out = torch.zeros(B, D * D, H, W, dtype=f1.dtype)

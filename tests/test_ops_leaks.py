@@ -8,7 +8,7 @@ autograd's buffers reach their steady size), malloc_trim, the resident set size
 at::parallel_for then runs the same chunk code inline, and the test is not slowed by the
 OpenMP barriers of a loaded machine.
 
-Measured on the 2-core machine kind (three runs): 0 to 0.14 MiB of growth over 10,000 calls
+Measured on a 2-core Intel Xeon (three runs): 0 to 0.14 MiB of growth over 10,000 calls
 (rigid flow and warp the most); the bar is 2 MiB. Leaking the smallest thing an operator
 allocates, one one-element tensor per call (about 470 bytes with its bookkeeping), grows it
 by 4.5-4.6 MiB, and test_the_measurement_sees_a_one_tensor_leak checks that this is caught.

@@ -35,3 +35,17 @@ def test_benchmark_runs_for_one_operator(capsys):
     bench.main(["--op", "rigid_flow", "--repeats", "1", "--small"])
     out = capsys.readouterr().out
     assert "rigid_flow" in out and "monodepth2" in out
+
+
+def test_the_distribution_declares_its_command_lines_and_version():
+    from importlib.metadata import distribution
+
+    import epc
+
+    dist = distribution("epcpp")
+    scripts = {ep.name: ep.value for ep in dist.entry_points if ep.group == "console_scripts"}
+    assert scripts == {"epc-train": "epc.train:main", "epc-eval": "epc.eval:main", "epc-predict": "epc.predict:main",
+                       "epc-bench": "epc.bench:main"}
+    assert dist.version == epc.__version__
+    assert "License :: OSI Approved :: MIT License" in dist.metadata.get_all("Classifier")
+    assert dist.metadata["Requires-Python"] == ">=3.10"

@@ -36,7 +36,7 @@ def depth_errors(gt, pred):
 
     gt, pred: (H, W) (any equal shape), metres; pred must be > 0 where gt > 0.
     Returns abs_rel = mean(|gt - p| / gt), sq_rel = mean((gt - p)^2 / gt), rmse, rmse_log (natural
-    log), a1 / a2 / a3 = fraction with max(gt / p, p / gt) < 1.25, 1.25^2, 1.25^3 (evaluation.md,
+    log), a1 / a2 / a3 = fraction with max(gt / p, p / gt) < 1.25, 1.25^2, 1.25^3 (docs/evaluation.md,
     monodepth2 compute_errors).
 
     >>> import numpy as np
@@ -74,7 +74,7 @@ def garg_crop_mask(height, width):
 def resize_depth(pred, size, mode="depth"):
     """Bilinear resize of a (h, w) depth map to size = (H, W).
 
-    mode "depth" resizes depth (SfMLearner, evaluation.md); "disparity" resizes 1 / depth and inverts
+    mode "depth" resizes depth (SfMLearner, docs/evaluation.md); "disparity" resizes 1 / depth and inverts
     back (monodepth2's variant). cv2 INTER_LINEAR = half-pixel bilinear (torch align_corners=False).
     """
     import cv2
@@ -95,7 +95,7 @@ def resize_depth(pred, size, mode="depth"):
 
 
 def eval_depth_kitti(gt_depth, pred_depth, median_scaling=True, cap=MAX_DEPTH, garg_crop=True, resize="depth"):
-    """KITTI Eigen protocol for one image (evaluation.md "Depth").
+    """KITTI Eigen protocol for one image (docs/evaluation.md "Depth").
 
     gt_depth: (H, W) metres, 0 = no measurement (projected velodyne). pred_depth: (h, w) metres (or the
     network's unit when median_scaling). The prediction is resized bilinearly to (H, W) (`resize`, see
@@ -156,7 +156,7 @@ class MeanAccumulator:
 def disparity_to_depth(disp, focal, baseline=KITTI_BASELINE):
     """Depth (m) = baseline * focal / disparity (px); 0 where disp <= 0.
 
-    For a network's width-normalised disparity pass disp * W (evaluation.md "Stereo").
+    For a network's width-normalised disparity pass disp * W (docs/evaluation.md "Stereo").
     """
     d = _np(disp)
     out = np.zeros_like(d)
@@ -178,7 +178,7 @@ def make3d_crop_image(image):
 
 
 def eval_depth_make3d(gt_grid, pred_depth, pred_is_cropped=True):
-    """Make3D C1 protocol for one image (evaluation.md "Make3D").
+    """Make3D C1 protocol for one image (docs/evaluation.md "Make3D").
 
     gt_grid: (55, 305) laser depth grid, metres. pred_depth: (h, w) metres, predicted on the 2:1 centre
     crop of the image (pred_is_cropped=True) or on the full image (it is then cropped by the same row

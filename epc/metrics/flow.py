@@ -39,7 +39,7 @@ def flow_errors(gt, valid, pred, abs_thresh=KITTI_OUTLIER_ABS, rel_thresh=KITTI_
 
 
 def upsample_flow(flow, size):
-    """Bilinear resize of flow to size = (H, W), scaling u by W / w and v by H / h (evaluation.md).
+    """Bilinear resize of flow to size = (H, W), scaling u by W / w and v by H / h (docs/evaluation.md).
 
     numpy (h, w, 2) -> numpy (H, W, 2) (cv2 INTER_LINEAR); torch (2, h, w) or (B, 2, h, w) -> torch of
     the same layout (F.interpolate, align_corners=False: the same half-pixel sampling).
@@ -155,7 +155,7 @@ class FlowAccumulator:
 
 def kitti_flow_accumulator(benchmark="kitti2015", fl_mode=None):
     """FlowAccumulator set up for KITTI: 2015 -> 3 px & 5 % outliers, pooled Fl (devkit) by default;
-    2012 -> 3 px outliers, per-image averaged (evaluation.md). EPE: per-image average."""
+    2012 -> 3 px outliers, per-image averaged (docs/evaluation.md). EPE: per-image average."""
     if benchmark == "kitti2015":
         return FlowAccumulator(fl_mode or "pooled", "per_image", KITTI_OUTLIER_ABS, KITTI_OUTLIER_REL)
     if benchmark == "kitti2012":

@@ -93,7 +93,7 @@ class SceneFlowAccumulator:
 
 
 def mono_sceneflow_disparities(depth0, depth1, disp0_gt, focal, baseline=KITTI_BASELINE):
-    """Monocular depths -> disparities for D1 / D2 (our documented choice; evaluation.md "Scene flow").
+    """Monocular depths -> disparities for D1 / D2 (our documented choice; docs/evaluation.md "Scene flow").
 
     depth0: (H, W) predicted depth of frame t; depth1: (H, W) depth at frame t+1 of the 3D point seen at
     each pixel of frame t (the moved point: the z of T * depth0 * K^-1 p for rigid motion, plus the

@@ -10,7 +10,7 @@ SYNTHETIC_MOVING_THRESHOLD = 0.5   # metres per frame (the synthetic world's car
 class ConfusionMatrix:
     """Confusion matrix accumulated over images; rows = GT class, columns = predicted class.
 
-    Scores (evaluation.md): pixel_acc = trace / total; mean_acc = mean over classes of diag / row sum;
+    Scores (docs/evaluation.md): pixel_acc = trace / total; mean_acc = mean over classes of diag / row sum;
     IoU = diag / (row + col - diag); miou = mean IoU; fwiou = sum(row frequency * IoU). Classes
     absent from both GT and prediction are left out of the means.
     """

@@ -11,7 +11,8 @@ import torch
 
 from .. import metrics as ev
 from ..data import io
-from ..data.kitti import KittiFlow, KittiOdometry, KittiRawSnippets, _chw, resize_image, split_path
+from ..data.base import resize_image, to_chw
+from ..data.kitti import KittiFlow, KittiOdometry, KittiRawSnippets, split_path
 from ..data.other import Make3D, Sintel
 from ..hmp import parse_motion
 from ..runs import resize_map
@@ -132,5 +133,5 @@ def make3d_pairs(args, nets):
     for i, name in enumerate(ds.names):
         s = ds[i]
         crop = ev.make3d_crop_image(s["target"].permute(1, 2, 0).numpy())
-        x = _chw(resize_image(crop, *nets.size))
+        x = to_chw(resize_image(crop, *nets.size))
         yield name, s["depth_gt"][0].double().numpy(), nets.depth(x)[0, 0].double().numpy()

@@ -19,7 +19,7 @@ RENDER_THREADS frame threads, default 2, seldom wait for the GIL), torch's own t
 pinned to one meanwhile (OpenMP threads spinning at barriers cost more than they bring on
 a shared machine). The output is deterministic for a seed (and independent of the thread
 count) and cached by every generation parameter plus CACHE_VERSION. At 128x416 with 2 x 2
-supersampling it renders 53-60 frames/s on the quiet 2-core machine (README, Data, has the
+supersampling it renders 53-60 frames/s on an otherwise idle 2-core Intel Xeon (docs/results.md, "Synthetic world renderer", has the
 measurements).
 """
 import contextlib
@@ -425,7 +425,7 @@ def _image(view, lo, colours, building, seed, s):
 
 CACHE_VERSION = 3   # part of the cache key: bump whenever the rendered output changes
 # Frames rendered at once, on threads (numpy releases the GIL; the output does not depend on it).
-# Measured at 128x416, 2 x 2 supersampling, on the quiet 2-core machine: 2 threads 64 frames/s
+# Measured at 128x416, 2 x 2 supersampling, on an otherwise idle 2-core Intel Xeon: 2 threads 64 frames/s
 # against 48 for 1 (the shading is bound by memory traffic, so not 2x).
 RENDER_THREADS = min(2, os.cpu_count() or 1)
 
