@@ -1,7 +1,7 @@
 """Data: everything that turns files or the synthetic world into samples.
 
 - base: SnippetDataset and the helpers every loader shares (to_chw, to_map, resize_image,
-  scale_intrinsics);
+  scale_intrinsics_to_size);
 - kitti: KITTI raw snippets, the 2012/2015 flow folders, odometry;
 - other: MPI-Sintel, Make3D, a folder of frames, a video file;
 - io: the file formats (images, KITTI PNGs, .flo, calibration, velodyne, poses);

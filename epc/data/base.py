@@ -19,10 +19,11 @@ import torch
 from .. import geometry
 from . import io
 
-__all__ = ["scale_intrinsics", "resize_image", "to_chw", "to_map", "SnippetDataset"]
+__all__ = ["scale_intrinsics_to_size", "resize_image", "to_chw", "to_map", "SnippetDataset"]
 
 
-def scale_intrinsics(K: np.ndarray | torch.Tensor, orig_size: tuple[int, int], new_size: tuple[int, int]) -> np.ndarray:
+def scale_intrinsics_to_size(K: np.ndarray | torch.Tensor, orig_size: tuple[int, int],
+                             new_size: tuple[int, int]) -> np.ndarray:
     """K (3, 3) of an image of orig_size (H, W) rescaled to new_size (H, W): fx, cx by
     W_new / W_orig; fy, cy by H_new / H_orig. Returns a float64 copy."""
     K = torch.as_tensor(np.asarray(K, dtype=np.float64))
@@ -138,7 +139,7 @@ class SnippetDataset(torch.utils.data.Dataset):
         sample["sources"] = torch.stack([to_chw(s) for s in sources]) if sources else \
             torch.zeros(0, 3, H, W)
         K = entry["K"] if entry.get("K") is not None else self._default_K(orig, entry)
-        sample["K"] = torch.from_numpy(scale_intrinsics(K, orig, (H, W))).float()
+        sample["K"] = torch.from_numpy(scale_intrinsics_to_size(K, orig, (H, W))).float()
         if self.stereo:
             sample["target_right"] = to_chw(resize_image(self._image(entry["right"], orig), H, W))
             sample["baseline"] = torch.tensor(entry["baseline"], dtype=torch.float32)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from . import io
-from .base import SnippetDataset, resize_image, scale_intrinsics, to_chw, to_map
+from .base import SnippetDataset, resize_image, scale_intrinsics_to_size, to_chw, to_map
 
 __all__ = ["DEFAULT_FOV_DEG", "intrinsics_from_fov", "Sintel", "Make3D", "FrameFolderSnippets",
            "VideoSnippets"]
@@ -248,7 +248,7 @@ class VideoSnippets(_FovDefault, torch.utils.data.Dataset):
         self.frames = frames
         self.size = frames[0].shape[:2]
         K0 = self._default_K(self.orig_size, None)
-        self.K = torch.from_numpy(scale_intrinsics(K0, self.orig_size, self.size)).float()
+        self.K = torch.from_numpy(scale_intrinsics_to_size(K0, self.orig_size, self.size)).float()
 
     def __len__(self):
         return len(self.frames) - 2
