@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 
-def euler_to_rotation(angles):
+def euler_to_rotation(angles: torch.Tensor) -> torch.Tensor:
     """(B, 3) Euler angles (rx, ry, rz) in radians -> (B, 3, 3) rotation R = Rx @ Ry @ Rz (SfMLearner).
 
     >>> import math, torch
@@ -25,7 +25,7 @@ def euler_to_rotation(angles):
     return Rx @ Ry @ Rz
 
 
-def pose_vec_to_mat(pose):
+def pose_vec_to_mat(pose: torch.Tensor) -> torch.Tensor:
     """(B, 6) (tx, ty, tz, rx, ry, rz) -> (B, 4, 4) rigid transform [R | t]."""
     B = pose.shape[0]
     T = torch.zeros(B, 4, 4, dtype=pose.dtype, device=pose.device)
@@ -35,7 +35,7 @@ def pose_vec_to_mat(pose):
     return T
 
 
-def invert_transform(T):
+def invert_transform(T: torch.Tensor) -> torch.Tensor:
     """Inverse of (B, 4, 4) rigid transforms: [R^T | -R^T t]."""
     R_inv = T[:, :3, :3].transpose(1, 2)
     out = torch.zeros_like(T)
@@ -45,7 +45,8 @@ def invert_transform(T):
     return out
 
 
-def stereo_transform(baseline, batch, dtype=torch.float32, device=None):
+def stereo_transform(baseline: float | torch.Tensor, batch: int, dtype: torch.dtype = torch.float32,
+                     device: torch.device | str | None = None) -> torch.Tensor:
     """(batch, 4, 4) T_{target->partner}: a pure x-translation by -baseline (the partner sits at
     x = +baseline). baseline: one number for the whole batch or a (batch,) tensor, one signed
     baseline per sample."""
@@ -58,7 +59,7 @@ def stereo_transform(baseline, batch, dtype=torch.float32, device=None):
     return T
 
 
-def scale_intrinsics(K, sx, sy):
+def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
     """K for an image resized by (sx, sy): fx, cx scale with x; fy, cy with y."""
     K = K.clone()
     K[..., 0, :] = K[..., 0, :] * sx
@@ -66,14 +67,14 @@ def scale_intrinsics(K, sx, sy):
     return K
 
 
-def pixel_grid(H, W, like):
+def pixel_grid(H: int, W: int, like: torch.Tensor) -> torch.Tensor:
     """(1, 3, H, W) homogeneous pixel coordinates h(p) = (j, i, 1)."""
     ys, xs = torch.meshgrid(torch.arange(H, dtype=like.dtype, device=like.device),
                             torch.arange(W, dtype=like.dtype, device=like.device), indexing="ij")
     return torch.stack([xs, ys, torch.ones_like(xs)]).unsqueeze(0)
 
 
-def backproject(depth, K, pixels=None):
+def backproject(depth: torch.Tensor, K: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
     """phi(p | D) = D(p) K^-1 h(p): (B, 1, H, W) depth -> (B, 3, H, W) camera points.
 
     pixels: (B or 1, 3, H, W) homogeneous pixel positions (default: the pixel grid).
@@ -85,12 +86,12 @@ def backproject(depth, K, pixels=None):
     return depth * rays
 
 
-def transform_points(T, points):
+def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Applies (B, 4, 4) or (B, 3, 4) transforms to (B, 3, H, W) points."""
     return torch.einsum("bij,bjhw->bihw", T[:, :3, :3], points) + T[:, :3, 3, None, None]
 
 
-def resize_flow(flow, size):
+def resize_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Bilinear resize of a (B, 2, h, w) flow in pixels to `size` (H, W), the vectors rescaled with it
     (u by W / w, v by H / h; align_corners=False)."""
     H, W = size

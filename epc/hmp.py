@@ -32,20 +32,21 @@ class ParsedMotion:
     projected_depth: torch.Tensor    # D^_s(p_st) (B,1)
     sampled_depth: torch.Tensor      # D_s(p_sf) (B,1), bilinear sample of the source depth (border padding)
 
-    def moving(self, threshold):
+    def moving(self, threshold: float) -> torch.Tensor:
         """Binary segmentation (B,1): ||M_d|| > threshold (each protocol's threshold:
         epc.metrics.KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD)."""
         return (channel_norm(self.dynamic_motion) > threshold).to(self.dynamic_motion.dtype)
 
 
-def channel_norm(v):
+def channel_norm(v: torch.Tensor) -> torch.Tensor:
     """The Euclidean norm over dim 1, keepdim: (B, C, H, W) -> (B, 1, H, W). A sum of squares, not
     torch.linalg.vector_norm (20x slower over dim 1 on a 2-core Intel Xeon: 18 ms a call at 128x416); the
     clamp keeps the gradient finite (zero) where v is exactly 0, as on occluded pixels."""
     return (v * v).sum(1, keepdim=True).clamp_min(1e-24).sqrt()
 
 
-def parse_motion(depth_t, depth_s, flow_ts, flow_st, K, T_ts, alpha_s):
+def parse_motion(depth_t: torch.Tensor, depth_s: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
+                 K: torch.Tensor, T_ts: torch.Tensor, alpha_s: float) -> ParsedMotion:
     """Runs the HMP for one scale.
 
     Args:

@@ -16,6 +16,7 @@ Where each consistency term trains (Algorithm 1): L_dc and L_mc train depth and
 motion with the flow held fixed (the flow is detached there); L_fc trains the
 flow with the rigid flow held fixed.
 """
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import torch
@@ -24,7 +25,7 @@ import torch.nn.functional as F
 import epc_ops
 
 from .geometry import invert_transform, scale_intrinsics, stereo_transform
-from .hmp import parse_motion
+from .hmp import ParsedMotion, parse_motion
 
 # Named profiler ranges (``python -m epc.bench step`` reports them; next to free when not profiling).
 scope = torch.profiler.record_function
@@ -35,7 +36,7 @@ FLOW_SMOOTHNESS_SCALE = 20.0
 EPS = 1e-7
 
 
-def structural_cost(image, synthesized, beta=BETA):
+def structural_cost(image: torch.Tensor, synthesized: torch.Tensor, beta: float = BETA) -> torch.Tensor:
     """s(I, I^) = (1 - beta) |I - I^| + beta (1 - SSIM(I, I^)) / 2, mean over channels: (B, 1, H, W).
     SSIM over 3x3 windows (reflection padding, C1 = 0.01^2, C2 = 0.03^2, clamped to [0, 1]); one C++
     operator, epc_ops.structural_cost: forward+backward 2.6-5.8x monodepth2's PyTorch SSIM, and
@@ -43,12 +44,12 @@ def structural_cost(image, synthesized, beta=BETA):
     return epc_ops.structural_cost(image, synthesized, beta)
 
 
-def masked_mean(value, mask):
+def masked_mean(value: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """sum_p mask(p) value(p) / sum_p mask(p); value (B, 1, H, W), mask (B, 1, H, W)."""
     return (mask * value).sum() / (mask.sum() + EPS)
 
 
-def view_synthesis_loss(image, synthesized, mask):
+def view_synthesis_loss(image: torch.Tensor, synthesized: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """L_vs = sum_p V_*(p) s(I(p), I^(p)), normalised by the mask sum."""
     return masked_mean(structural_cost(image, synthesized), mask)
 
@@ -58,7 +59,8 @@ def _second_differences(x):
             x[..., 2:, :] - 2 * x[..., 1:-1, :] + x[..., :-2, :])
 
 
-def edge_aware_smoothness(field, image, alpha_e=ALPHA_E, edge_order=2):
+def edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor, alpha_e: float = ALPHA_E,
+                          edge_order: int = 2) -> torch.Tensor:
     """L_s = mean_p |nabla^2 O(p)| exp(-alpha_e |nabla^k I(p)|), both directions, k = edge_order."""
     fx, fy = _second_differences(field)
     if edge_order == 2:
@@ -70,23 +72,23 @@ def edge_aware_smoothness(field, image, alpha_e=ALPHA_E, edge_order=2):
     return (fx.abs() * wx).mean() + (fy.abs() * wy).mean()
 
 
-def disparity_smoothness(disp, image, **kwargs):
+def disparity_smoothness(disp: torch.Tensor, image: torch.Tensor, **kwargs) -> torch.Tensor:
     """Smoothness of disparity divided by its per-image mean (scale invariant)."""
     return edge_aware_smoothness(disp / (disp.mean((2, 3), keepdim=True) + EPS), image, **kwargs)
 
 
-def flow_smoothness(flow, image, **kwargs):
+def flow_smoothness(flow: torch.Tensor, image: torch.Tensor, **kwargs) -> torch.Tensor:
     """Smoothness of flow / 20."""
     return edge_aware_smoothness(flow / FLOW_SMOOTHNESS_SCALE, image, **kwargs)
 
 
-def depth_consistency(parsed, mask):
+def depth_consistency(parsed: ParsedMotion, mask: torch.Tensor) -> torch.Tensor:
     """L_dc = sum_p V (1 - S) |D_s(p_sf) - D^_s(p_st)|, normalised; the flow (hence p_sf) is held fixed
     by the caller passing a parse made with a detached flow."""
     return masked_mean((parsed.sampled_depth - parsed.projected_depth).abs(), mask)
 
 
-def flow_difference(flow, rigid_flow):
+def flow_difference(flow: torch.Tensor, rigid_flow: torch.Tensor) -> torch.Tensor:
     """|p_sf - p_st| = |F_{t->s} - rigid flow|, L1 over the two components: (B, 1, H, W)."""
     return (flow - rigid_flow).abs().sum(1, keepdim=True)
 
@@ -107,7 +109,7 @@ class LossWeights:
     lr: float = 1.0    # left-right disparity consistency (weight not given in the paper)
 
     @classmethod
-    def from_vector(cls, lambdas, **stereo):
+    def from_vector(cls, lambdas: Sequence[float], **stereo: float) -> "LossWeights":
         """From the paper's [l_dvs, l_fvs, l_ds, l_fs, l_dc, l_mc, l_fc]."""
         if len(lambdas) != 7:
             raise ValueError(f"LossWeights.from_vector: expected 7 lambdas [dvs, fvs, ds, fs, dc, mc, fc], got {list(lambdas)}")
@@ -129,7 +131,7 @@ class LossTerms:
     cs: torch.Tensor
     lr: torch.Tensor
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
@@ -152,12 +154,12 @@ FLOW_TERMS = ("fvs", "fs", "dc", "mc", "fc")
 SOURCE_DEPTH_TERMS = ("dvs", "dc", "mc")   # through the HMP, where flow exists
 
 
-def needed_networks(weights):
+def needed_networks(weights: LossWeights) -> tuple[bool, bool]:
     """(depth and motion needed, flow needed) for these loss weights."""
     return (any(getattr(weights, n) != 0 for n in DEPTH_TERMS), any(getattr(weights, n) != 0 for n in FLOW_TERMS))
 
 
-def needs_source_depth(weights, with_flow):
+def needs_source_depth(weights: LossWeights, with_flow: bool) -> bool:
     """Whether a term uses the source frames' depth: only the HMP does (M_d, hence S, and L_dc),
     which runs where flow exists and view synthesis, L_dc or L_mc train the depth. Without flow
     (stage 1) and for L_fc alone (stage 3b: the rigid flow, from the target's depth) it is not."""
@@ -167,7 +169,9 @@ def needs_source_depth(weights, with_flow):
 REPROJECTIONS = ("min", "inside_mean")
 
 
-def rigid_view_synthesis_without_flow(image, sources, depth, K, poses_ts, reprojection):
+def rigid_view_synthesis_without_flow(image: torch.Tensor, sources: Sequence[torch.Tensor], depth: torch.Tensor,
+                                      K: torch.Tensor, poses_ts: Sequence[torch.Tensor],
+                                      reprojection: str) -> torch.Tensor:
     """L_vs(D) of one scale where no flow exists yet (stage 1: V = 1, S = 0), summed over the sources.
 
     reprojection "min" (the default run): per pixel, the smaller structural cost of the sources
@@ -192,8 +196,14 @@ def rigid_view_synthesis_without_flow(image, sources, depth, K, poses_ts, reproj
     return sum(per_source)
 
 
-def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_st, poses_ts, K, weights,
-                   alpha_s=0.0, stereo=None, reprojection="inside_mean"):
+def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
+                   disp_target: Sequence[torch.Tensor] | None,
+                   disp_sources: Sequence[Sequence[torch.Tensor]] | None,
+                   flows_ts: Sequence[Sequence[torch.Tensor]] | None,
+                   flows_st: Sequence[Sequence[torch.Tensor]] | None,
+                   poses_ts: Sequence[torch.Tensor], K: torch.Tensor, weights: LossWeights,
+                   alpha_s: float = 0.0, stereo: tuple[torch.Tensor, float | torch.Tensor] | None = None,
+                   reprojection: str = "inside_mean") -> tuple[torch.Tensor, LossTerms]:
     """All loss terms of one batch of snippets, and the weighted total (docs/method.md, section 4).
 
     Args:
@@ -306,7 +316,8 @@ def snippet_losses(target, sources, disp_target, disp_sources, flows_ts, flows_s
     return total, LossTerms(**sums)
 
 
-def stereo_terms(image_left, image_right, disparities, K, baseline):
+def stereo_terms(image_left: torch.Tensor, image_right: torch.Tensor, disparities: torch.Tensor, K: torch.Tensor,
+                 baseline: float | torch.Tensor) -> dict[str, torch.Tensor]:
     """Stereo losses for the left image and its right partner at one scale.
 
     disparities: (B, 2, H, W): the left and the right image's disparity (both from the left image).

@@ -8,6 +8,8 @@ scales must be an exact halving); other sizes are refused with a clear error.
 OptFlowNet warps features with ``epc_ops.warp`` and correlates them with
 ``epc_ops.cost_volume``, so the C++ kernels are what a training step runs.
 """
+from collections.abc import Sequence
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -20,7 +22,7 @@ INPUT_MULTIPLE = 8
 NUM_SCALES = 4
 
 
-def check_input_size(name, image, multiple=INPUT_MULTIPLE):
+def check_input_size(name: str, image: torch.Tensor, multiple: int = INPUT_MULTIPLE) -> None:
     if image.dim() != 4:
         raise ValueError(f"{name}: input must have shape (B, C, H, W), got {tuple(image.shape)}")
     H, W = image.shape[2:]
@@ -32,7 +34,7 @@ def check_input_size(name, image, multiple=INPUT_MULTIPLE):
         )
 
 
-def scaled(channels, width):
+def scaled(channels: int, width: float) -> int:
     return max(1, int(round(channels * width)))
 
 
@@ -44,7 +46,8 @@ def _crop_like(x, ref):
 class ConvBlock(nn.Sequential):
     """conv -> [BatchNorm] -> activation."""
 
-    def __init__(self, cin, cout, kernel=3, stride=1, dilation=1, batch_norm=False, activation=None):
+    def __init__(self, cin: int, cout: int, kernel: int = 3, stride: int = 1, dilation: int = 1,
+                 batch_norm: bool = False, activation: nn.Module | None = None) -> None:
         layers = [nn.Conv2d(cin, cout, kernel, stride, dilation * (kernel - 1) // 2, dilation, bias=not batch_norm)]
         if batch_norm:
             layers.append(nn.BatchNorm2d(cout))
@@ -72,7 +75,8 @@ class DepthNet(nn.Module):
     ENCODER = [(32, 7), (64, 5), (128, 3), (256, 3), (512, 3), (512, 3), (512, 3)]
     DECODER = [512, 512, 256, 128, 64, 32, 16]
 
-    def __init__(self, width=1.0, max_disp=10.0, min_disp=0.01, batch_norm=False, outputs=1):
+    def __init__(self, width: float = 1.0, max_disp: float = 10.0, min_disp: float = 0.01, batch_norm: bool = False,
+                 outputs: int = 1) -> None:
         super().__init__()
         self.max_disp, self.min_disp, self.outputs = max_disp, min_disp, outputs
         enc = [scaled(c, width) for c, _ in self.ENCODER]
@@ -95,7 +99,7 @@ class DepthNet(nn.Module):
                 self.predict.append(nn.Conv2d(cout, outputs, 3, 1, 1))
             cin = cout
 
-    def forward(self, image):
+    def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
         check_input_size("DepthNet", image)
         features, x = [], image
         for block in self.encoder:
@@ -127,7 +131,7 @@ class MotionNet(nn.Module):
 
     CHANNELS = [(16, 7), (32, 5), (64, 3), (128, 3), (256, 3), (256, 3), (256, 3)]
 
-    def __init__(self, width=1.0, num_sources=2):
+    def __init__(self, width: float = 1.0, num_sources: int = 2) -> None:
         super().__init__()
         self.num_sources = num_sources
         layers, cin = [], 3 * (1 + num_sources)
@@ -137,7 +141,7 @@ class MotionNet(nn.Module):
         self.features = nn.Sequential(*layers)
         self.pose = nn.Conv2d(cin, 6 * num_sources, 1)
 
-    def forward(self, frames):
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
         check_input_size("MotionNet", frames)
         expected = 3 * (1 + self.num_sources)
         if frames.shape[1] != expected:
@@ -161,7 +165,7 @@ class FlowDecoder(nn.Module):
 
     CHANNELS = [128, 128, 96, 64, 32]
 
-    def __init__(self, cin, width):
+    def __init__(self, cin: int, width: float) -> None:
         super().__init__()
         c = [scaled(ch, width) for ch in self.CHANNELS]
         inputs = [cin, c[0], c[0] + c[1], c[1] + c[2], c[2] + c[3]]
@@ -169,7 +173,7 @@ class FlowDecoder(nn.Module):
         self.flow = nn.Conv2d(c[3] + c[4], 2, 3, 1, 1)
         self.out_channels = c[4]
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         a = self.layers[0](x)
         b = self.layers[1](a)
         for layer in self.layers[2:]:
@@ -196,7 +200,7 @@ class OptFlowNet(nn.Module):
     CONTEXT = [(128, 1), (128, 2), (128, 4), (96, 8), (64, 16), (32, 1)]
     MAX_DISPLACEMENT = 4
 
-    def __init__(self, width=1.0):
+    def __init__(self, width: float = 1.0) -> None:
         super().__init__()
         chans = [scaled(c, width) for c in self.PYRAMID]
         self.pyramid = nn.ModuleList()
@@ -222,7 +226,7 @@ class OptFlowNet(nn.Module):
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)
 
-    def features(self, image):
+    def features(self, image: torch.Tensor) -> list[torch.Tensor]:
         check_input_size("OptFlowNet", image)
         out, x = [], image
         for level in self.pyramid:
@@ -230,7 +234,8 @@ class OptFlowNet(nn.Module):
             out.append(x)
         return out  # levels 1..6
 
-    def decode(self, feats1, feats2, size):
+    def decode(self, feats1: Sequence[torch.Tensor], feats2: Sequence[torch.Tensor],
+               size: tuple[int, int]) -> list[torch.Tensor]:
         flow, flows = None, {}
         for decoder, level in zip(self.decoders, (6, 5, 4, 3, 2)):
             f1, f2 = feats1[level - 1], feats2[level - 1]
@@ -249,16 +254,17 @@ class OptFlowNet(nn.Module):
         H, W = size
         return [resize_flow(flows[level], (H >> s, W >> s)) for s, level in enumerate((2, 3, 4, 5))]
 
-    def forward(self, image1, image2, both_directions=False):
+    def forward(self, image1: torch.Tensor, image2: torch.Tensor, both_directions: bool = False
+                ) -> list[torch.Tensor] | tuple[list[torch.Tensor], list[torch.Tensor]]:
         f1, f2 = self.features(image1), self.features(image2)
         size = image1.shape[2:]
         if both_directions:
             return self.decode(f1, f2, size), self.decode(f2, f1, size)
         return self.decode(f1, f2, size)
 
-    def forward_both(self, image1, image2):
+    def forward_both(self, image1: torch.Tensor, image2: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         return self(image1, image2, both_directions=True)
 
 
-def count_parameters(module):
+def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())

@@ -11,7 +11,7 @@ class ProgressBar:
 
     WIDTH = 24
 
-    def __init__(self, label: str, total: Optional[int], unit: str = "it", enabled: bool = True):
+    def __init__(self, label: str, total: Optional[int], unit: str = "it", enabled: bool = True) -> None:
         self.label, self.total, self.unit, self.enabled = label, total, unit, enabled
         self.start = self.last = time.perf_counter()
         self.done, self.note, self.shown = 0, "", False

@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 
 
-def colorize_depth(depth, max_depth=None):
+def colorize_depth(depth: np.ndarray, max_depth: float | None = None) -> np.ndarray:
     """(H, W) depth -> (H, W, 3) uint8 RGB: inverse depth through the magma-like INFERNO map
     (near = bright), normalised by its 95th percentile (or 1 / max_depth)."""
     inv = 1.0 / np.maximum(np.asarray(depth, dtype=np.float64), 1e-6)
@@ -27,7 +27,7 @@ def _color_wheel():
 WHEEL = _color_wheel()
 
 
-def flow_to_color(flow, max_magnitude=None):
+def flow_to_color(flow: np.ndarray, max_magnitude: float | None = None) -> np.ndarray:
     """(H, W, 2) flow in pixels -> (H, W, 3) uint8 RGB with the Middlebury colour wheel: hue =
     direction, saturation = magnitude / max_magnitude (default: the largest finite magnitude)."""
     flow = np.asarray(flow, dtype=np.float64)
@@ -48,7 +48,8 @@ def flow_to_color(flow, max_magnitude=None):
     return (col * 255).round().astype(np.uint8)
 
 
-def overlay_mask(image, mask, colour=(255, 40, 40), alpha=0.5):
+def overlay_mask(image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int] = (255, 40, 40),
+                 alpha: float = 0.5) -> np.ndarray:
     """(H, W, 3) uint8 image with a soft (H, W) mask in [0, 1] blended in `colour`."""
     image = np.asarray(image, dtype=np.float64)
     m = np.clip(np.asarray(mask, dtype=np.float64), 0, 1)[..., None] * alpha
