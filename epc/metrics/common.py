@@ -1,5 +1,6 @@
 """Input handling shared by the metrics: one checked helper each (numpy or torch in, float64 numpy out)."""
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 def _np(x, dtype=np.float64):
@@ -16,7 +17,7 @@ def _mask(x, shape, name):
     return m
 
 
-def as_flow_hw2(flow, name="flow"):
+def as_flow_hw2(flow: ArrayLike, name: str = "flow") -> np.ndarray:
     """Flow as float64 (H, W, 2); accepts (2, H, W) when unambiguous (see the module docstring)."""
     f = _np(flow)
     if f.ndim == 3 and f.shape[-1] == 2:

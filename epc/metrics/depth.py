@@ -8,7 +8,10 @@ results dicts of python floats (docs/evaluation.md).
 >>> round(depth_errors(gt, gt * 1.1)["abs_rel"], 6)
 0.1
 """
+from collections.abc import Mapping
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .common import _np, _same_shape
 
@@ -31,7 +34,7 @@ MAKE3D_GRID_SIZE = (55, 305)
 MAKE3D_GRID_CROP_ROWS = (17, 38)
 
 
-def depth_errors(gt, pred):
+def depth_errors(gt: ArrayLike, pred: ArrayLike) -> dict[str, float]:
     """The seven standard depth metrics over the pixels where gt > 0 (no scaling or cropping here).
 
     gt, pred: (H, W) (any equal shape), metres; pred must be > 0 where gt > 0.
@@ -63,7 +66,7 @@ def depth_errors(gt, pred):
     return out
 
 
-def garg_crop_mask(height, width):
+def garg_crop_mask(height: int, width: int) -> np.ndarray:
     """(H, W) bool mask of the Garg crop: rows [0.40810811 H, 0.99189189 H), cols [0.03594771 W, 0.96405229 W)."""
     top, bottom, left, right = (int(f * s) for f, s in zip(GARG_CROP, (height, height, width, width)))
     m = np.zeros((height, width), dtype=bool)
@@ -71,7 +74,7 @@ def garg_crop_mask(height, width):
     return m
 
 
-def resize_depth(pred, size, mode="depth"):
+def resize_depth(pred: ArrayLike, size: tuple[int, int], mode: str = "depth") -> np.ndarray:
     """Bilinear resize of a (h, w) depth map to size = (H, W).
 
     mode "depth" resizes depth (SfMLearner, docs/evaluation.md); "disparity" resizes 1 / depth and inverts
@@ -94,7 +97,8 @@ def resize_depth(pred, size, mode="depth"):
     raise ValueError(f"resize mode must be 'depth' or 'disparity', got {mode!r}")
 
 
-def eval_depth_kitti(gt_depth, pred_depth, median_scaling=True, cap=MAX_DEPTH, garg_crop=True, resize="depth"):
+def eval_depth_kitti(gt_depth: ArrayLike, pred_depth: ArrayLike, median_scaling: bool = True,
+                     cap: float = MAX_DEPTH, garg_crop: bool = True, resize: str = "depth") -> dict[str, float]:
     """KITTI Eigen protocol for one image (docs/evaluation.md "Depth").
 
     gt_depth: (H, W) metres, 0 = no measurement (projected velodyne). pred_depth: (h, w) metres (or the
@@ -130,14 +134,14 @@ class MeanAccumulator:
     `n_pixels` is summed, not averaged; `scale` also gets its std (monodepth2 prints both).
     """
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.rows = []
 
-    def add(self, metrics):
+    def add(self, metrics: Mapping[str, float]) -> Mapping[str, float]:
         self.rows.append(dict(metrics))
         return metrics
 
-    def result(self):
+    def result(self) -> dict[str, float]:
         if not self.rows:
             raise ValueError("no image was evaluated")
         out = {}
@@ -153,7 +157,7 @@ class MeanAccumulator:
         return out
 
 
-def disparity_to_depth(disp, focal, baseline=KITTI_BASELINE):
+def disparity_to_depth(disp: ArrayLike, focal: float, baseline: float = KITTI_BASELINE) -> np.ndarray:
     """Depth (m) = baseline * focal / disparity (px); 0 where disp <= 0.
 
     For a network's width-normalised disparity pass disp * W (docs/evaluation.md "Stereo").
@@ -165,19 +169,19 @@ def disparity_to_depth(disp, focal, baseline=KITTI_BASELINE):
     return out
 
 
-def depth_to_disparity(depth, focal, baseline=KITTI_BASELINE):
+def depth_to_disparity(depth: ArrayLike, focal: float, baseline: float = KITTI_BASELINE) -> np.ndarray:
     """Disparity (px) = focal * baseline / depth (m); 0 where depth <= 0."""
     return disparity_to_depth(depth, focal, baseline)  # the same formula both ways
 
 
-def make3d_crop_image(image):
+def make3d_crop_image(image: np.ndarray) -> np.ndarray:
     """2:1 centre crop of a Make3D image (H = 2272 rows): rows 710 .. 1562, all columns."""
     a = image
     r0, r1 = (int(round(f * a.shape[0] / MAKE3D_IMAGE_SIZE[0])) for f in MAKE3D_IMAGE_CROP_ROWS)
     return a[r0:r1]
 
 
-def eval_depth_make3d(gt_grid, pred_depth, pred_is_cropped=True):
+def eval_depth_make3d(gt_grid: ArrayLike, pred_depth: ArrayLike, pred_is_cropped: bool = True) -> dict[str, float]:
     """Make3D C1 protocol for one image (docs/evaluation.md "Make3D").
 
     gt_grid: (55, 305) laser depth grid, metres. pred_depth: (h, w) metres, predicted on the 2:1 centre

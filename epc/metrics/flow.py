@@ -6,10 +6,16 @@ file readers return. Channel-first (2, H, W) input, as the networks emit it, is 
 transposed when the layout is unambiguous (first axis 2, last axis not 2); anything else raises.
 """
 import math
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .common import _mask, _np, _same_shape, as_flow_hw2
+
+if TYPE_CHECKING:   # torch in, torch out, without importing torch here
+    import torch
 
 # KITTI 2015 outliers (devkit tau = [3, 0.05]): error > 3 px AND error > 5 % of the GT magnitude.
 KITTI_OUTLIER_ABS = 3.0
@@ -18,7 +24,8 @@ KITTI_OUTLIER_REL = 0.05
 KITTI2012_OUTLIER_REL = 0.0
 
 
-def flow_errors(gt, valid, pred, abs_thresh=KITTI_OUTLIER_ABS, rel_thresh=KITTI_OUTLIER_REL):
+def flow_errors(gt: ArrayLike, valid: ArrayLike, pred: ArrayLike, abs_thresh: float = KITTI_OUTLIER_ABS,
+                rel_thresh: float = KITTI_OUTLIER_REL) -> dict[str, float]:
     """End-point error and KITTI outlier rate over the valid pixels of one image.
 
     gt, pred: (H, W, 2) flow in pixels ((2, H, W) accepted, see as_flow_hw2); valid: (H, W) bool.
@@ -38,7 +45,7 @@ def flow_errors(gt, valid, pred, abs_thresh=KITTI_OUTLIER_ABS, rel_thresh=KITTI_
             "n": float(n), "n_outliers": float(out.sum())}
 
 
-def upsample_flow(flow, size):
+def upsample_flow(flow: "np.ndarray | torch.Tensor", size: tuple[int, int]) -> "np.ndarray | torch.Tensor":
     """Bilinear resize of flow to size = (H, W), scaling u by W / w and v by H / h (docs/evaluation.md).
 
     numpy (h, w, 2) -> numpy (H, W, 2) (cv2 INTER_LINEAR); torch (2, h, w) or (B, 2, h, w) -> torch of
@@ -79,8 +86,8 @@ class FlowAccumulator:
     An image contributes to a per-image average only where it has pixels in that split / region.
     """
 
-    def __init__(self, fl_mode="pooled", epe_mode="per_image", abs_thresh=KITTI_OUTLIER_ABS,
-                 rel_thresh=KITTI_OUTLIER_REL):
+    def __init__(self, fl_mode: str = "pooled", epe_mode: str = "per_image", abs_thresh: float = KITTI_OUTLIER_ABS,
+                 rel_thresh: float = KITTI_OUTLIER_REL) -> None:
         for name, mode in (("fl_mode", fl_mode), ("epe_mode", epe_mode)):
             if mode not in ("pooled", "per_image"):
                 raise ValueError(f"{name} must be 'pooled' or 'per_image', got {mode!r}")
@@ -90,7 +97,8 @@ class FlowAccumulator:
         self.per_image = {}  # key -> list of (epe, fl)
         self.n_images = 0
 
-    def add(self, pred, gt, masks, obj_map=None):
+    def add(self, pred: ArrayLike, gt: ArrayLike, masks: Mapping[str, ArrayLike],
+            obj_map: ArrayLike | None = None) -> dict[str, dict[str, float]]:
         """pred (h, w, 2) (upsampled to the GT size if smaller), gt (H, W, 2), masks {name: (H, W) bool}.
 
         obj_map: optional (H, W), 0 = background, > 0 = (moving) object. Returns this image's
@@ -122,7 +130,7 @@ class FlowAccumulator:
         self.n_images += 1
         return image
 
-    def result(self):
+    def result(self) -> dict[str, float]:
         if not self.n_images:
             raise ValueError("no image was evaluated")
         out = {}
@@ -144,7 +152,7 @@ class FlowAccumulator:
         out["n_images"] = float(self.n_images)
         return out
 
-    def protocol(self):
+    def protocol(self) -> dict[str, str]:
         """Strings naming the variant that ran (for printing / JSON)."""
         return {"fl": f"{self.fl_mode} (fl_*_pooled = KITTI devkit: outliers summed over images / valid "
                       "pixels summed; fl_*_per_image = per-image fraction averaged over images)",
@@ -153,7 +161,7 @@ class FlowAccumulator:
                 "outlier": f"EPE > {self.abs_thresh} px and EPE > {self.rel_thresh} * |gt|"}
 
 
-def kitti_flow_accumulator(benchmark="kitti2015", fl_mode=None):
+def kitti_flow_accumulator(benchmark: str = "kitti2015", fl_mode: str | None = None) -> FlowAccumulator:
     """FlowAccumulator set up for KITTI: 2015 -> 3 px & 5 % outliers, pooled Fl (devkit) by default;
     2012 -> 3 px outliers, per-image averaged (docs/evaluation.md). EPE: per-image average."""
     if benchmark == "kitti2015":
@@ -163,7 +171,7 @@ def kitti_flow_accumulator(benchmark="kitti2015", fl_mode=None):
     raise ValueError(f"benchmark must be 'kitti2015' or 'kitti2012', got {benchmark!r}")
 
 
-def kitti_flow_masks(valid_occ, valid_noc=None):
+def kitti_flow_masks(valid_occ: ArrayLike, valid_noc: ArrayLike | None = None) -> dict[str, np.ndarray]:
     """Splits of KITTI flow GT: all = flow_occ valid, noc = flow_noc valid, occ = all and not noc."""
     v_all = _np(valid_occ, bool)
     if valid_noc is None:
@@ -172,7 +180,7 @@ def kitti_flow_masks(valid_occ, valid_noc=None):
     return {"noc": v_noc, "occ": v_all & ~v_noc, "all": v_all}
 
 
-def sintel_flow_masks(occlusion, invalid=None):
+def sintel_flow_masks(occlusion: ArrayLike, invalid: ArrayLike | None = None) -> dict[str, np.ndarray]:
     """Splits of Sintel: all = every pixel (minus `invalid` if given), noc = not occluded, occ = occluded.
 
     occlusion / invalid: (H, W), nonzero = occluded / invalid (the 0/255 PNGs of the dataset).

@@ -5,7 +5,10 @@ Poses are (N, 4, 4) camera-to-world matrices (KITTI pose files: T_w_ci, frame 0 
 """
 import math
 
+from collections.abc import Sequence
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .common import _np, _same_shape
 
@@ -25,7 +28,7 @@ def _poses(x, name):
     return p
 
 
-def ate_5frame(gt_xyz, pred_xyz):
+def ate_5frame(gt_xyz: ArrayLike, pred_xyz: ArrayLike) -> dict[str, float]:
     """SfMLearner's snippet ATE (kitti_eval/pose_evaluation_utils.py compute_ate), one snippet.
 
     gt_xyz, pred_xyz: (N, 3) positions (m) of the snippet's frames, both in the first frame's
@@ -42,7 +45,8 @@ def ate_5frame(gt_xyz, pred_xyz):
     return {"ate": float(np.sqrt(np.sum((p * scale - g) ** 2)) / g.shape[0])}
 
 
-def ate_5frame_sequence(gt_poses, est_poses, snippet_len=ATE_SNIPPET_LEN):
+def ate_5frame_sequence(gt_poses: ArrayLike, est_poses: ArrayLike, snippet_len: int = ATE_SNIPPET_LEN
+                        ) -> dict[str, float]:
     """Mean and std of ate_5frame over every snippet of `snippet_len` consecutive frames of a sequence.
 
     gt_poses: (N, 4, 4) camera-to-world. est_poses: either (N, 4, 4) (a full trajectory, e.g. chained
@@ -72,14 +76,15 @@ def ate_5frame_sequence(gt_poses, est_poses, snippet_len=ATE_SNIPPET_LEN):
     return {"ate_mean": float(a.mean()), "ate_std": float(a.std()), "n_snippets": float(S)}
 
 
-def trajectory_distances(poses):
+def trajectory_distances(poses: ArrayLike) -> np.ndarray:
     """(N,) cumulative path length (m) along the positions of (N, 4, 4) poses (devkit)."""
     t = _poses(poses, "poses")[:, :3, 3]
     return np.concatenate([[0.0], np.cumsum(np.sqrt(((t[1:] - t[:-1]) ** 2).sum(-1)))])
 
 
-def kitti_odometry_errors(gt_poses, est_poses, frame_ids=None, lengths=ODOM_SEGMENT_LENGTHS,
-                          step=ODOM_STEP_FRAMES):
+def kitti_odometry_errors(gt_poses: ArrayLike, est_poses: ArrayLike, frame_ids: ArrayLike | None = None,
+                          lengths: Sequence[float] = ODOM_SEGMENT_LENGTHS,
+                          step: int = ODOM_STEP_FRAMES) -> dict[str, float]:
     """KITTI odometry devkit t_err (%) and r_err (deg / 100 m), no alignment.
 
     gt_poses: (N, 4, 4) camera-to-world GT of the whole sequence. est_poses: (M, 4, 4) estimates of the
@@ -123,7 +128,7 @@ def kitti_odometry_errors(gt_poses, est_poses, frame_ids=None, lengths=ODOM_SEGM
             "n_segments": float(len(t_errs))}
 
 
-def umeyama_alignment(x, y, with_scale=False):
+def umeyama_alignment(x: np.ndarray, y: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Least-squares Sim(3) / SE(3) (R, t, c) minimising ||y - (c R x + t)|| (Umeyama, PAMI 1991).
 
     x, y: (3, n) corresponding points (x = estimate, y = reference). Returns R (3, 3), t (3,), c
@@ -145,7 +150,7 @@ def umeyama_alignment(x, y, with_scale=False):
     return R, t, c
 
 
-def align_trajectory(gt_poses, est_poses, mode):
+def align_trajectory(gt_poses: ArrayLike, est_poses: ArrayLike, mode: str) -> tuple[np.ndarray, dict[str, float]]:
     """kitti-odom-eval's optional alignment of estimated poses to corresponding GT poses.
 
     gt_poses, est_poses: (M, 4, 4), row k of each = the same frame. mode:
@@ -174,7 +179,7 @@ def align_trajectory(gt_poses, est_poses, mode):
     return e, {"scale": c}
 
 
-def trajectory_ate(gt_poses, est_poses):
+def trajectory_ate(gt_poses: ArrayLike, est_poses: ArrayLike) -> dict[str, float]:
     """RMSE (m) of the position errors over corresponding (M, 4, 4) poses (kitti-odom-eval compute_ATE;
     not SfMLearner's snippet ATE)."""
     g, e = _poses(gt_poses, "gt_poses"), _poses(est_poses, "est_poses")
@@ -182,7 +187,7 @@ def trajectory_ate(gt_poses, est_poses):
     return {"ate_rmse": float(np.sqrt(np.mean(((g[:, :3, 3] - e[:, :3, 3]) ** 2).sum(-1))))}
 
 
-def relative_pose_errors(gt_poses, est_poses):
+def relative_pose_errors(gt_poses: ArrayLike, est_poses: ArrayLike) -> dict[str, float]:
     """Mean translation (m) and rotation (deg) error of consecutive relative poses (kitti-odom-eval
     compute_RPE): err_k = inv(inv(G_k) G_k+1) inv(E_k) E_k+1 over corresponding (M, 4, 4) poses."""
     g, e = _poses(gt_poses, "gt_poses"), _poses(est_poses, "est_poses")
@@ -196,7 +201,8 @@ def relative_pose_errors(gt_poses, est_poses):
     return {"rpe_trans": float(t.mean()), "rpe_rot": float(np.degrees(r.mean()))}
 
 
-def odometry_toolbox_eval(gt_poses, est_poses, frame_ids=None, align=None):
+def odometry_toolbox_eval(gt_poses: ArrayLike, est_poses: ArrayLike, frame_ids: ArrayLike | None = None,
+                          align: str | None = None) -> dict[str, float]:
     """One sequence through kitti-odom-eval's eval_odom.py pipeline (its printed numbers).
 
     gt_poses: (N, 4, 4) whole-sequence GT; est_poses (M, 4, 4) for GT frames frame_ids (default 0..N-1;

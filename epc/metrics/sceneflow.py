@@ -2,13 +2,15 @@
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .common import _mask, _np, _same_shape, as_flow_hw2
 from .depth import KITTI_BASELINE, depth_to_disparity
 from .flow import KITTI_OUTLIER_ABS, KITTI_OUTLIER_REL
 
 
-def disparity_errors(gt, pred, valid=None, abs_thresh=KITTI_OUTLIER_ABS, rel_thresh=KITTI_OUTLIER_REL):
+def disparity_errors(gt: ArrayLike, pred: ArrayLike, valid: ArrayLike | None = None,
+                     abs_thresh: float = KITTI_OUTLIER_ABS, rel_thresh: float = KITTI_OUTLIER_REL) -> dict[str, float]:
     """D1 outlier rate and mean absolute error of a disparity map (devkit disp_error.m).
 
     gt, pred: (H, W) disparity in pixels; valid: (H, W) bool (default gt > 0). Outlier: |d - d*| > 3 px
@@ -25,7 +27,9 @@ def disparity_errors(gt, pred, valid=None, abs_thresh=KITTI_OUTLIER_ABS, rel_thr
             "n": float(n), "n_outliers": float(out.sum())}
 
 
-def sceneflow_outliers(disp0_gt, disp1_gt, flow_gt, flow_valid, disp0, disp1, flow, obj_map=None):
+def sceneflow_outliers(disp0_gt: ArrayLike, disp1_gt: ArrayLike, flow_gt: ArrayLike, flow_valid: ArrayLike,
+                       disp0: ArrayLike, disp1: ArrayLike, flow: ArrayLike,
+                       obj_map: ArrayLike | None = None) -> dict[str, float]:
     """Outlier counts of KITTI 2015 scene flow for one image (devkit evaluate_scene_flow).
 
     disp0_gt / disp1_gt: (H, W) disp_occ_0 / disp_occ_1 in pixels, <= 0 = invalid; flow_gt (H, W, 2) and
@@ -67,18 +71,18 @@ class SceneFlowAccumulator:
     """Pools sceneflow_outliers counts over images (the devkit's rule); result() -> D1/D2/FL/SF rates
     per region ("d1_all", "sf_fg", ...) and the pixel counts ("n_d1_all", ...)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.counts = {}
         self.n_images = 0
 
-    def add(self, *args, **kwargs):
+    def add(self, *args: ArrayLike, **kwargs: ArrayLike) -> dict[str, float]:
         c = sceneflow_outliers(*args, **kwargs)
         for k, v in c.items():
             self.counts[k] = self.counts.get(k, 0.0) + v
         self.n_images += 1
         return c
 
-    def result(self):
+    def result(self) -> dict[str, float]:
         if not self.n_images:
             raise ValueError("no image was evaluated")
         out = {}
@@ -92,7 +96,8 @@ class SceneFlowAccumulator:
         return out
 
 
-def mono_sceneflow_disparities(depth0, depth1, disp0_gt, focal, baseline=KITTI_BASELINE):
+def mono_sceneflow_disparities(depth0: ArrayLike, depth1: ArrayLike, disp0_gt: ArrayLike, focal: float,
+                               baseline: float = KITTI_BASELINE) -> tuple[np.ndarray, np.ndarray, float]:
     """Monocular depths -> disparities for D1 / D2 (our documented choice; docs/evaluation.md "Scene flow").
 
     depth0: (H, W) predicted depth of frame t; depth1: (H, W) depth at frame t+1 of the 3D point seen at

@@ -1,5 +1,6 @@
 """Moving-object segmentation metrics (2 classes, pooled confusion matrix; docs/evaluation.md)."""
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .common import _mask, _np, _same_shape
 
@@ -15,11 +16,11 @@ class ConfusionMatrix:
     absent from both GT and prediction are left out of the means.
     """
 
-    def __init__(self, num_classes=2):
+    def __init__(self, num_classes: int = 2) -> None:
         self.num_classes = num_classes
         self.matrix = np.zeros((num_classes, num_classes), dtype=np.int64)
 
-    def add(self, gt, pred, valid=None):
+    def add(self, gt: ArrayLike, pred: ArrayLike, valid: ArrayLike | None = None) -> "ConfusionMatrix":
         """gt, pred: (H, W) integer class maps (or bool masks); valid: optional (H, W) bool."""
         g, p = _np(gt, np.int64), _np(pred, np.int64)
         _same_shape(g, p, ("gt", "pred"))
@@ -33,7 +34,7 @@ class ConfusionMatrix:
         self.matrix += np.bincount(g.ravel() * k + p.ravel(), minlength=k * k).reshape(k, k)
         return self
 
-    def scores(self):
+    def scores(self) -> dict[str, float]:
         m = self.matrix.astype(np.float64)
         total = m.sum()
         if total == 0:
@@ -51,7 +52,7 @@ class ConfusionMatrix:
                 "n": float(total)}
 
 
-def segmentation_scores(gt_mask, pred_mask):
+def segmentation_scores(gt_mask: ArrayLike, pred_mask: ArrayLike) -> dict[str, float]:
     """Two-class scores of one image: gt_mask, pred_mask (H, W) bool or {0, 1} (obj_map > 0 = moving).
 
     Returns pixel_acc, mean_acc, miou, fwiou, n (ConfusionMatrix; pool images with it instead).
