@@ -6,8 +6,9 @@ import json
 import math
 import os
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import Any, List, Optional
 
 STAGE_KINDS = ("depth_motion", "flow")
 KITTI_SPLITS = ("eigen_zhou", "all")
@@ -54,8 +55,9 @@ class StageConfig:
     steps: int
 
 
-def algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, rounds=2, lr=2e-4, lr_round=2e-5,
-               fc=0.005, ds=1.0, mc=0.25):
+def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_flow_round: int, rounds: int = 2,
+               lr: float = 2e-4, lr_round: float = 2e-5, fc: float = 0.005, ds: float = 1.0,
+               mc: float = 0.25) -> list[StageConfig]:
     """The stages of the paper's Algorithm 1 (ds: lambda_ds of the depth stages, mc: lambda_mc of the
     rounds; the paper's 1 and 0.25)."""
     stages = [StageConfig("1_depth_motion", "depth_motion", [1, 0, ds, 0, 0, 0, 0], 0.0, lr, steps_depth),
@@ -89,7 +91,7 @@ class TrainConfig:
     stereo_weights: List[float] = field(default_factory=lambda: [4.0, 10.0, 1.0])  # cvs, cs, left-right
 
 
-def preset(name):
+def preset(name: str) -> TrainConfig:
     """'default' (synthetic, minutes on a CPU), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
     if name == "default":
         return TrainConfig()
@@ -108,11 +110,11 @@ def preset(name):
     raise ValueError(f"unknown preset {name!r}: choose from {', '.join(repr(p) for p in PRESETS)}")
 
 
-def to_dict(config):
+def to_dict(config: TrainConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
-def from_dict(data):
+def from_dict(data: dict[str, Any]) -> TrainConfig:
     """TrainConfig from a (possibly partial) nested dict, e.g. a YAML or JSON file."""
     if not isinstance(data, dict):
         raise ValueError(f"config: expected a mapping of sections (data, model, stages, ...), got {data!r:.60}")
@@ -154,7 +156,7 @@ def _sub(cls, value, where):
     return cls(**value)
 
 
-def flatten(config):
+def flatten(config: TrainConfig) -> dict[str, Any]:
     """{dotted key: value} of every field, e.g. 'data.height', 'stages.0.name'."""
     flat = {}
 
@@ -172,7 +174,8 @@ def flatten(config):
     return flat
 
 
-def differences(a, b, selected=lambda key: True):
+def differences(a: TrainConfig, b: TrainConfig, selected: Callable[[str], bool] = lambda key: True
+                ) -> list[tuple[str, str, str]]:
     """[(key, repr in a, repr in b)] of the selected keys whose values differ ('absent' where a
     key exists on one side only, e.g. a stage more)."""
     fa, fb = flatten(a), flatten(b)
@@ -185,7 +188,7 @@ def differences(a, b, selected=lambda key: True):
     return out
 
 
-def load(path):
+def load(path: str) -> TrainConfig:
     """A YAML (.yaml, .yml) or JSON file; ValueError naming the file when it is not a usable
     configuration."""
     with open(path) as f:
@@ -207,14 +210,14 @@ def load(path):
         raise ValueError(f"{path}: {e}") from None
 
 
-def save(config, path):
+def save(config: TrainConfig, path: str) -> None:
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w") as f:
         json.dump(to_dict(config), f, indent=2)
     os.replace(tmp, path)
 
 
-def apply_override(config, assignment):
+def apply_override(config: TrainConfig, assignment: str) -> TrainConfig:
     """'data.height=96', 'stages.0.steps=50', 'stages.2_flow.lr=1e-4' (a stage by index or by
     name), 'precision=bf16': the value is parsed as JSON when it can be (numbers, booleans,
     lists, null), else kept as a string; validate() then checks its type and range."""
@@ -280,7 +283,7 @@ def _type_name(hint):
             type(None): "null"}.get(hint, hint.__name__)
 
 
-def check_types(obj, where=""):
+def check_types(obj: Any, where: str = "") -> None:
     """Every field of a (nested) configuration has its declared type: a --set value or a YAML
     file could give data.height = "abc" or a stage's lr = [1]."""
     hints = typing.get_type_hints(type(obj))
@@ -293,7 +296,7 @@ def check_types(obj, where=""):
                 check_types(item, f"{name}.{k}." if isinstance(value, list) else f"{name}.")
 
 
-def validate(config):
+def validate(config: TrainConfig) -> TrainConfig:
     """Raises ValueError with a clear message for a configuration that cannot run."""
     check_types(config)
     d, m = config.data, config.model

@@ -10,9 +10,13 @@ good one. A checkpoint holds the whole configuration; :func:`load_checkpoint` re
 network shapes or stage list differ from the run that resumes it.
 """
 import os
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
+from torch.utils.data import Dataset
 
 from . import config as cfg
 from .data.synthetic import SyntheticSnippets
@@ -23,7 +27,7 @@ from .models import INPUT_MULTIPLE, DepthNet, MotionNet, OptFlowNet
 CHECKPOINT = "checkpoint.pt"
 
 
-def build_networks(config):
+def build_networks(config: cfg.TrainConfig) -> dict[str, nn.Module]:
     m = config.model
     depth = DepthNet(m.depth_width, m.max_disp, m.min_disp, batch_norm=config.data.stereo,
                      outputs=2 if config.data.stereo else 1)
@@ -34,7 +38,7 @@ def build_networks(config):
     return nets
 
 
-def build_datasets(config):
+def build_datasets(config: cfg.TrainConfig) -> tuple[Dataset, Dataset | None]:
     d = config.data
     if d.source == "synthetic":
         cache = os.path.expanduser(d.cache_dir) if d.cache_dir else None
@@ -47,7 +51,7 @@ def build_datasets(config):
                                    allow_test_drives=d.allow_test_drives, stereo=d.stereo), None
 
 
-def save_checkpoint(path, state):
+def save_checkpoint(path: str, state: Mapping[str, Any]) -> None:
     """Atomic: a kill during the write leaves the previous checkpoint intact."""
     tmp = f"{path}.tmp{os.getpid()}"
     torch.save(state, tmp)
@@ -56,7 +60,7 @@ def save_checkpoint(path, state):
     os.replace(tmp, path)
 
 
-def read_checkpoint(path):
+def read_checkpoint(path: str) -> tuple[dict[str, Any], cfg.TrainConfig]:
     """(state saved by save_checkpoint, its TrainConfig); ValueError naming the file when it is
     not one (truncated, corrupt, some other file, a configuration this version cannot read)."""
     try:
@@ -75,7 +79,7 @@ def read_checkpoint(path):
         raise ValueError(f"{path}: the checkpoint's configuration cannot be read ({e})") from None
 
 
-def fixed_by_checkpoint(key):
+def fixed_by_checkpoint(key: str) -> bool:
     """Whether a configuration key (config.flatten) cannot change between a checkpoint and the
     run that resumes it: the networks' shapes (model.*; data.stereo adds DepthNet's batch norm
     and second output) and the stage list that the saved stage index points into."""
@@ -83,7 +87,7 @@ def fixed_by_checkpoint(key):
     return parts[0] == "model" or key == "data.stereo" or (parts[0] == "stages" and parts[-1] in ("name", "train"))
 
 
-def load_checkpoint(path, config):
+def load_checkpoint(path: str, config: cfg.TrainConfig) -> dict[str, Any]:
     """The checkpoint's state, refused with a ValueError listing every key that differs where the
     checkpoint's configuration and this run's must agree."""
     state, saved = read_checkpoint(path)
@@ -94,7 +98,7 @@ def load_checkpoint(path, config):
     return state
 
 
-def load_run(path):
+def load_run(path: str) -> tuple[cfg.TrainConfig, dict[str, nn.Module]]:
     """(config, networks) of a trained run: a run directory or its checkpoint file."""
     ckpt = os.path.join(path, CHECKPOINT) if os.path.isdir(path) else path
     if not os.path.exists(ckpt):
@@ -112,7 +116,7 @@ def load_run(path):
 MIN_SIZE = 32   # as epc.config.validate: four output scales of a 7-level DispNet
 
 
-def parse_size(text):
+def parse_size(text: str) -> tuple[int, int]:
     """'HxW' -> (H, W), both positive multiples of 8 and at least 32."""
     parts = text.lower().replace("*", "x").split("x")
     try:
@@ -127,7 +131,8 @@ def parse_size(text):
 
 # ----------------------------------------------------------------------------- inference
 
-def load_networks(path, size=None, device="cpu"):
+def load_networks(path: str, size: Sequence[int] | None = None, device: str | torch.device = "cpu"
+                  ) -> tuple[cfg.TrainConfig, "Networks"]:
     """(config, Networks) of an epc.train run directory or checkpoint; ValueError / FileNotFoundError
     naming the file when it is missing or no compatible checkpoint."""
     config, nets = load_run(path)
@@ -137,7 +142,7 @@ def load_networks(path, size=None, device="cpu"):
 class Networks:
     """DepthNet, MotionNet and OptFlowNet of a run; inputs (3, h, w) or (B, 3, h, w) at ``size``."""
 
-    def __init__(self, nets, size, device="cpu"):
+    def __init__(self, nets: Mapping[str, nn.Module], size: Sequence[int], device: str | torch.device = "cpu") -> None:
         self.nets = {k: v.to(device).eval() for k, v in nets.items()}
         self.size, self.device = tuple(int(s) for s in size), torch.device(device)
 
@@ -148,28 +153,28 @@ class Networks:
         return x.to(self.device)
 
     @torch.no_grad()
-    def depth(self, image):
+    def depth(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 1, h, w) depth (1 / finest disparity), network scale."""
         return (1.0 / self.nets["depth"](self._x(image))[0][:, :1]).float().cpu()
 
     @torch.no_grad()
-    def flows(self, image1, image2):
+    def flows(self, image1: torch.Tensor, image2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(forward F_{1->2}, backward F_{2->1}), each (B, 2, h, w) in network pixels."""
         fw, bw = self.nets["flow"](self._x(image1), self._x(image2), both_directions=True)
         return fw[0].float().cpu(), bw[0].float().cpu()
 
     @torch.no_grad()
-    def poses(self, target, prev, nxt):
+    def poses(self, target: torch.Tensor, prev: torch.Tensor, nxt: torch.Tensor) -> torch.Tensor:
         """(B, 2, 4, 4) float64: T_{t->t-1}, T_{t->t+1} of MotionNet on (t, t-1, t+1)."""
         vec = self.nets["motion"](torch.cat([self._x(target), self._x(prev), self._x(nxt)], 1)).float().cpu()
         return torch.stack([pose_vec_to_mat(vec[:, k]) for k in range(2)], 1).double()
 
-    def flow_at(self, sample, size):
+    def flow_at(self, sample: Mapping[str, Any], size: Sequence[int]) -> np.ndarray:
         """Flow target -> next source of a dataset sample, (H, W, 2) numpy at ``size`` (vectors scaled)."""
         fw, _ = self.flows(sample["target"], sample["sources"][-1])
         return resize_flow(fw, tuple(size))[0].permute(1, 2, 0).double().numpy()
 
-    def trajectory(self, samples):
+    def trajectory(self, samples: Iterable[Mapping[str, Any]]) -> np.ndarray:
         """Camera-to-world poses (N, 4, 4) of the frames of consecutive 3-frame snippets (t-1, t, t+1):
         P_0 = I, P_{t+1} = P_t inv(T_{t->t+1}); the first step is inv(T_{1->0}) of the first snippet.
         N = number of snippets + 2."""
@@ -185,7 +190,7 @@ class Networks:
         return np.stack(chain)
 
 
-def resize_map(x, size):
+def resize_map(x: np.ndarray | torch.Tensor, size: Sequence[int]) -> np.ndarray:
     """(h, w) numpy / (1, 1, h, w) tensor map -> (H, W) float64 numpy, bilinear."""
     t = torch.as_tensor(np.asarray(x, np.float64)) if not torch.is_tensor(x) else x.double()
     t = t.reshape(1, 1, *t.shape[-2:])
