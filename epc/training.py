@@ -9,24 +9,36 @@ rate, pictures of the input, depth, flow, V and S) and, on the synthetic world, 
 import json
 import os
 import sys
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 import torch.distributed as dist
+from torch import nn
+from torch.utils.data import Dataset
 
 from . import config as cfg
 from .geometry import pose_vec_to_mat
-from .losses import LossWeights, needed_networks, needs_source_depth, snippet_losses
+from .losses import LossTerms, LossWeights, needed_networks, needs_source_depth, snippet_losses
 from .progress import ProgressBar
 from .protocols.synthetic import PROTOCOL as SYNTHETIC_PROTOCOL, baselines, evaluate_networks, print_results
 from .runs import CHECKPOINT, Networks, build_datasets, build_networks, load_checkpoint, save_checkpoint
+
+if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
+
+Nets = Mapping[str, nn.Module]          # {"depth": DepthNet, "motion": MotionNet, "flow": OptFlowNet}
+Batch = Mapping[str, torch.Tensor]      # a collated batch of samples (see epc.data.base)
+PerSource = list[list[torch.Tensor]]    # per source frame, one map per scale (disparities, flows)
 
 
 class NonFiniteLoss(RuntimeError):
     pass
 
 
-def batch_indices(step, batch_size, size, seed, stage_index, rank=0, world=1):
+def batch_indices(step: int, batch_size: int, size: int, seed: int, stage_index: int, rank: int = 0,
+                  world: int = 1) -> list[int]:
     """The dataset indices of a step: a deterministic function of (seed, stage, step), so a
     resumed run sees exactly the batches the killed one would have seen."""
     out = []
@@ -38,12 +50,12 @@ def batch_indices(step, batch_size, size, seed, stage_index, rank=0, world=1):
     return out
 
 
-def collate(dataset, indices):
+def collate(dataset: Dataset, indices: Sequence[int]) -> dict[str, torch.Tensor]:
     items = [dataset[i] for i in indices]
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}
 
 
-def stage_weights(stage, config):
+def stage_weights(stage: cfg.StageConfig, config: cfg.TrainConfig) -> LossWeights:
     """The stage's LossWeights: its lambda vector, plus the stereo weights in depth stages."""
     weights = LossWeights.from_vector(stage.lambdas, cvs=config.stereo_weights[0], cs=config.stereo_weights[1],
                                       lr=config.stereo_weights[2])
@@ -61,7 +73,8 @@ def _autocast(config):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16")
 
 
-def depth_outputs(nets, batch, stage, config, weights):
+def depth_outputs(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig, weights: LossWeights
+                  ) -> tuple[list[torch.Tensor], PerSource | None]:
     """Disparities of (target, [source 0, source 1]): each frame's depth once per step, one
     DepthNet call on the 3B frames; where no weighted term uses the sources' depth, on the B
     targets only, and (target, None). (With batch norm on, its statistics then come from the
@@ -77,7 +90,7 @@ def depth_outputs(nets, batch, stage, config, weights):
     return [d[:B] for d in disps], [[d[B:2 * B] for d in disps], [d[2 * B:] for d in disps]]
 
 
-def motion_outputs(nets, batch, stage, config):
+def motion_outputs(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig) -> list[torch.Tensor]:
     """T_{t->s} (B, 4, 4) for both sources, from one MotionNet call."""
     target, sources = batch["target"], batch["sources"]
     with torch.set_grad_enabled(stage.train == "depth_motion"), _autocast(config):
@@ -85,7 +98,7 @@ def motion_outputs(nets, batch, stage, config):
     return [pose_vec_to_mat(vec[:, k].float()) for k in range(2)]
 
 
-def flow_outputs(nets, batch, stage, config):
+def flow_outputs(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig) -> tuple[PerSource, PerSource]:
     """(F_{t->s}, F_{s->t}) per source, 4 scales each: both directions for both sources in one
     call, sharing the feature pyramids."""
     target, sources = batch["target"], batch["sources"]
@@ -97,7 +110,9 @@ def flow_outputs(nets, batch, stage, config):
     return [[f[:B] for f in forward], [f[B:] for f in forward]], [[f[:B] for f in backward], [f[B:] for f in backward]]
 
 
-def stage_losses(batch, stage, config, weights, disp_t, disp_s, poses, flows_ts, flows_st):
+def stage_losses(batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig, weights: LossWeights,
+                 disp_t: list[torch.Tensor] | None, disp_s: PerSource | None, poses: list[torch.Tensor] | None,
+                 flows_ts: PerSource | None, flows_st: PerSource | None) -> tuple[torch.Tensor, LossTerms]:
     """The loss terms of a batch given the networks' outputs (None where a stage needs none)."""
     # Every sample's own signed baseline: a batch mixes left-camera (+b) and right-camera (-b) targets.
     stereo = (batch["target_right"], batch["baseline"]) if config.data.stereo and stage.train == "depth_motion" else None
@@ -106,7 +121,8 @@ def stage_losses(batch, stage, config, weights, disp_t, disp_s, poses, flows_ts,
                           batch["K"], weights, stage.alpha_s, stereo=stereo, reprojection=config.reprojection)
 
 
-def forward_losses(nets, batch, stage, config):
+def forward_losses(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig
+                   ) -> tuple[torch.Tensor, LossTerms]:
     """Runs the networks a stage needs (the frozen ones without gradient) and the losses."""
     weights = stage_weights(stage, config)
     need_depth, need_flow = needed_networks(weights)
@@ -122,7 +138,7 @@ def forward_losses(nets, batch, stage, config):
 MAX_SKIPPED_STEPS = 20   # bf16 updates skipped for non-finite gradients before a stage gives up
 
 
-def non_finite_gradients(nets, trainable):
+def non_finite_gradients(nets: Nets, trainable: Sequence[str]) -> list[str]:
     """Names of the trainable parameters whose gradient holds NaN or inf. First one fused pass
     over all gradients (GradScaler's check, which multiplies them by 1: values unchanged): 3.8 ms
     against 28 ms for one isfinite per parameter on a 2-core Intel Xeon, 10% of a default-run stage-1 step.
@@ -142,12 +158,12 @@ def non_finite_gradients(nets, trainable):
     return [name for name, g in named if not torch.isfinite(g).all()] if found else []
 
 
-def trained_networks(stage):
+def trained_networks(stage: cfg.StageConfig) -> list[str]:
     """Names of the networks a stage trains."""
     return ["depth", "motion"] if stage.train == "depth_motion" else ["flow"]
 
 
-def stage_networks(nets, stage):
+def stage_networks(nets: Nets, stage: cfg.StageConfig) -> list[str]:
     """Puts the networks a stage trains in train mode with gradients and freezes the others;
     returns the names of the trained ones."""
     trainable = trained_networks(stage)
@@ -158,14 +174,15 @@ def stage_networks(nets, stage):
     return trainable
 
 
-def make_optimizer(nets, trainable, stage):
+def make_optimizer(nets: Nets, trainable: Sequence[str], stage: cfg.StageConfig) -> torch.optim.Adam:
     # fused: one kernel over all parameters, 3.5x faster than the per-tensor loop on a 2-core Intel Xeon
     # (29 against 103 ms a step for DepthNet + MotionNet at width 1).
     return torch.optim.Adam([p for n in trainable for p in nets[n].parameters()], lr=stage.lr, betas=(0.9, 0.999),
                             fused=True)
 
 
-def train_step(nets, wrapped, trainable, optimizer, batch, stage, config, step):
+def train_step(nets: Nets, wrapped: Nets, trainable: Sequence[str], optimizer: torch.optim.Optimizer, batch: Batch,
+               stage: cfg.StageConfig, config: cfg.TrainConfig, step: int) -> tuple[torch.Tensor, LossTerms, list[str]]:
     """One optimisation step of `stage` on `batch` (wrapped: the networks as the forward pass
     sees them, DDP-wrapped where distributed). Returns (total, terms, bad): bad names the
     parameters whose gradient is non-finite, in which case (bf16 only) no update was made."""
@@ -182,7 +199,7 @@ def train_step(nets, wrapped, trainable, optimizer, batch, stage, config, step):
     return total, terms, bad
 
 
-def check_finite(total, terms, stage, step):
+def check_finite(total: torch.Tensor, terms: LossTerms, stage: cfg.StageConfig, step: int) -> None:
     if torch.isfinite(total):
         return
     bad = [name for name, value in terms.as_dict().items() if not torch.isfinite(value)]
@@ -190,7 +207,7 @@ def check_finite(total, terms, stage, step):
                         f"= {[float(terms.as_dict()[n]) for n in bad]}; the last good checkpoint is kept")
 
 
-def make_writer(out_dir, enabled):
+def make_writer(out_dir: str, enabled: bool) -> "SummaryWriter | None":
     if not enabled:
         return None
     try:
@@ -201,7 +218,7 @@ def make_writer(out_dir, enabled):
     return SummaryWriter(os.path.join(out_dir, "tensorboard"))
 
 
-def log_pictures(writer, nets, batch, global_step):
+def log_pictures(writer: "SummaryWriter", nets: Nets, batch: Batch, global_step: int) -> None:
     """Input, depth, flow (colour-coded), V and S of the first item of a batch."""
     from .visualize import colorize_depth, flow_to_color
     from .hmp import parse_motion
@@ -221,7 +238,7 @@ def log_pictures(writer, nets, batch, global_step):
     writer.add_image("moving_mask", parsed.moving_mask[0].clamp(0, 1), global_step)
 
 
-def train(config, out_dir, resume=False, progress=True):
+def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Runs every stage of the configuration, resuming from out_dir/checkpoint.pt if asked.
     Returns the evaluation dict (also written to out_dir/eval.json on rank 0)."""
     cfg.validate(config)
