@@ -3,8 +3,10 @@ truth and either prediction files (args.pred) or the networks of a run (nets, ep
 args.checkpoint) and returns a result dict: "task", "benchmark", "metrics", "counts" (frames,
 pixels) and "protocol" (the variant that ran). ``args`` holds the task's options (epc.eval's
 command line documents each); docs/evaluation.md describes the protocols."""
+import argparse
 import glob
 import os
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +24,7 @@ NOT_AVAILABLE = ("not available yet for this task: running a checkpoint on it (a
                  "predictions to files and pass --pred")
 
 
-def score_depth(args, nets=None):
+def score_depth(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     acc = ev.MeanAccumulator()
     if args.checkpoint:
         args.pred_kind = "depth"
@@ -41,7 +43,7 @@ def score_depth(args, nets=None):
                          "median_scaling": not args.no_median_scaling, "pred_kind": args.pred_kind}}
 
 
-def score_flow_kitti(args, nets=None):
+def score_flow_kitti(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     occ_dir, noc_dir, names = kitti_flow_files(args.gt)
     acc = ev.kitti_flow_accumulator(args.benchmark, args.fl_mode)
     have_occ, have_noc = os.path.isdir(occ_dir), os.path.isdir(noc_dir)
@@ -74,7 +76,7 @@ def score_flow_kitti(args, nets=None):
     return {"task": "flow", "benchmark": args.benchmark, "metrics": r, "counts": counts, "protocol": proto}
 
 
-def score_flow_flo(args, nets=None):
+def score_flow_flo(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     """Sintel (flow/**/*.flo + occlusions/) and Middlebury (**/*.flo, unknown > 1e9)."""
     require(args.gt, "folder")
     if args.checkpoint:
@@ -113,13 +115,13 @@ def score_flow_flo(args, nets=None):
     return {"task": "flow", "benchmark": args.benchmark, "metrics": metrics, "counts": counts, "protocol": proto}
 
 
-def score_flow(args, nets=None):
+def score_flow(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     if args.benchmark in ("kitti2015", "kitti2012"):
         return score_flow_kitti(args, nets)
     return score_flow_flo(args, nets)
 
 
-def score_odometry(args, nets=None):
+def score_odometry(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     require(args.gt, "folder")
     if args.checkpoint:
         where = os.path.join(args.gt, "poses")
@@ -164,7 +166,7 @@ def score_odometry(args, nets=None):
                                          "the pose file (no alignment option applies)"}}
 
 
-def score_segmentation(args, nets=None):
+def score_segmentation(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     require(args.gt, "folder")
     if args.checkpoint:
         predict, scales = ckpt.moving_predictor(args, nets), []
@@ -205,7 +207,7 @@ def score_segmentation(args, nets=None):
             "protocol": proto}
 
 
-def score_sceneflow(args, nets=None):
+def score_sceneflow(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     require(args.gt, "folder")
     if args.checkpoint:
         predict = ckpt.sceneflow_predictor(args, nets)
@@ -247,7 +249,7 @@ def score_sceneflow(args, nets=None):
                          **({"mono_disparities": ckpt.MONO_SCENEFLOW} if args.checkpoint else {})}}
 
 
-def score_make3d(args, nets=None):
+def score_make3d(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     require(args.gt, "folder")
     if args.checkpoint:
         args.pred_full_image = False
@@ -275,7 +277,7 @@ def score_make3d(args, nets=None):
                          "aggregation": "per image, then mean"}}
 
 
-def score_synthetic(args, nets=None):
+def score_synthetic(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     """A trained run on the held-out synthetic worlds of its configuration (epc.protocols.synthetic)."""
     if not args.checkpoint:
         raise EvalInputError("synthetic: --checkpoint RUN_DIR (an epc.train run directory) is required")

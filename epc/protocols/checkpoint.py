@@ -2,8 +2,11 @@
 each adapter runs them at the network size and returns predictions at the ground truth's size, for
 the same scoring code as prediction files. ``nets`` is an epc.runs.Networks; ``args`` the task's
 options (epc.eval's)."""
+import argparse
 import os
 import warnings
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
 
 import cv2
 import numpy as np
@@ -11,15 +14,15 @@ import torch
 
 from .. import metrics as ev
 from ..data import io
-from ..data.base import resize_image, to_chw
+from ..data.base import SnippetDataset, resize_image, to_chw
 from ..data.kitti import KittiFlow, KittiOdometry, KittiRawSnippets, split_path
 from ..data.other import Make3D, Sintel
-from ..hmp import parse_motion
-from ..runs import resize_map
+from ..hmp import ParsedMotion, parse_motion
+from ..runs import Networks, resize_map
 from .files import EvalInputError, require
 
 
-def samples_by_name(ds, suffix=""):
+def samples_by_name(ds: SnippetDataset, suffix: str = "") -> Callable[[str], dict[str, Any]]:
     """stem -> the dataset sample named stem[:-len(suffix)]; error naming the stem when absent."""
     index = {n + suffix: i for i, n in enumerate(ds.names)}
 
@@ -30,13 +33,13 @@ def samples_by_name(ds, suffix=""):
     return get
 
 
-def kitti_flow_samples(args, nets, need_K):
+def kitti_flow_samples(args: argparse.Namespace, nets: Networks, need_K: bool) -> Callable[[str], dict[str, Any]]:
     """KittiFlow of --gt at the network size (flow needs no intrinsics: identity K without calib)."""
     calib = any(os.path.isdir(os.path.join(args.gt, d)) for d in ("calib_cam_to_cam", "calib"))
     return samples_by_name(KittiFlow(args.gt, *nets.size, K=None if calib or need_K else np.eye(3)), "_10")
 
 
-def flow_predictor(args, nets):
+def flow_predictor(args: argparse.Namespace, nets: Networks) -> Callable[[str, tuple[int, int]], np.ndarray]:
     """stem, GT size -> flow (H, W, 2) of the flow network on (frame t, t+1), upsampled with vector scaling."""
     if args.benchmark == "sintel":
         root = os.path.normpath(args.gt)
@@ -50,7 +53,7 @@ def flow_predictor(args, nets):
     return lambda stem, size: nets.flow_at(get(stem), size)
 
 
-def depth_pairs(args, nets):
+def depth_pairs(args: argparse.Namespace, nets: Networks) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
     """(name, gt depth, predicted depth at the network size) on KITTI raw frames (Velodyne GT)."""
     split = args.split_file or split_path("eigen", "test_files.txt")
     ds = KittiRawSnippets(require(args.gt, "folder"), split, *nets.size, cameras=(2,), edge="repeat",
@@ -62,7 +65,7 @@ def depth_pairs(args, nets):
         yield name, s["depth_gt"][0].double().numpy(), nets.depth(s["target"])[0, 0].double().numpy()
 
 
-def trajectory(args, nets, seq):
+def trajectory(args: argparse.Namespace, nets: Networks, seq: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(gt poses, frame ids, chained MotionNet poses) of one KITTI odometry sequence."""
     pose_path = require(os.path.join(args.gt, "poses", f"{seq}.txt"))
     ds = KittiOdometry(args.gt, [seq], *nets.size)
@@ -73,7 +76,8 @@ def trajectory(args, nets, seq):
     return io.read_kitti_poses(pose_path), np.arange(first, first + len(est)), est
 
 
-def parse_frame_pair(nets, s, scale=None):
+def parse_frame_pair(nets: Networks, s: Mapping[str, Any], scale: float | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, ParsedMotion]:
     """HMP of a KittiFlow sample, frame t against t+1: (depth_t, depth_t+1, flow t -> t+1, ParsedMotion),
     depths and pose translation multiplied by scale (None: network units)."""
     depth = nets.depth(torch.stack([s["target"], s["sources"][1]]))
@@ -84,7 +88,8 @@ def parse_frame_pair(nets, s, scale=None):
     return depth * k, fw, parse_motion(depth[:1] * k, depth[1:] * k, fw, bw, s["K"][None], T, 0.0)
 
 
-def moving_predictor(args, nets):
+def moving_predictor(args: argparse.Namespace, nets: Networks
+                     ) -> Callable[[str, tuple[int, int]], tuple[np.ndarray, float | None]]:
     """stem, GT size -> (moving mask (H, W) bool, depth scale): HMP ||M_d|| > --moving-threshold of frame t
     against t+1, depth and pose median-scaled to the depth of disp_occ_0 (f * 0.54 m / d) where there."""
     get = kitti_flow_samples(args, nets, need_K=True)
@@ -112,7 +117,8 @@ MONO_SCENEFLOW = ("disp0 = f b / (k D_t); disp1 = f b / (k D1) with D1 the depth
                   f"b = {ev.KITTI_BASELINE} m); flow = the flow network, upsampled with vector scaling")
 
 
-def sceneflow_predictor(args, nets):
+def sceneflow_predictor(args: argparse.Namespace, nets: Networks
+                        ) -> Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """stem, disp_occ_0 -> (disp0, disp1, flow) at the GT size, as MONO_SCENEFLOW says."""
     get = kitti_flow_samples(args, nets, need_K=True)
 
@@ -127,7 +133,7 @@ def sceneflow_predictor(args, nets):
     return predict
 
 
-def make3d_pairs(args, nets):
+def make3d_pairs(args: argparse.Namespace, nets: Networks) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
     """(name, GT grid, depth of the 2:1 centre crop) on root/Test134 + root/Gridlaserdata (needs scipy)."""
     ds = Make3D(require(args.gt, "folder"), None, None)
     for i, name in enumerate(ds.names):

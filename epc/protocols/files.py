@@ -2,6 +2,7 @@
 .flo, .npy stacks, pose files), with errors that name the file or folder that is missing."""
 import glob
 import os
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
@@ -13,13 +14,13 @@ class EvalInputError(ValueError):
     """A problem with the command's inputs (missing file, unknown layout)."""
 
 
-def require(path, what="file"):
+def require(path: str, what: str = "file") -> str:
     if not os.path.exists(path):
         raise EvalInputError(f"{path}: no such {what}")
     return path
 
 
-def find_file(base, rel_stem, exts, what):
+def find_file(base: str, rel_stem: str, exts: Sequence[str], what: str) -> str:
     """base/rel_stem + the first extension that exists; error naming every path tried."""
     tried = [os.path.join(base, rel_stem + e) for e in exts]
     for p in tried:
@@ -28,19 +29,19 @@ def find_file(base, rel_stem, exts, what):
     raise EvalInputError(f"missing {what}: none of {', '.join(tried)} exists")
 
 
-def files_under(root, pattern):
+def files_under(root: str, pattern: str) -> list[str]:
     files = sorted(glob.glob(os.path.join(root, "**", pattern), recursive=True))
     return [os.path.relpath(f, root) for f in files]
 
 
-def load_npy(path, allow_pickle=False):
+def load_npy(path: str, allow_pickle: bool = False) -> np.ndarray | np.lib.npyio.NpzFile:
     try:
         return np.load(path, allow_pickle=allow_pickle)
     except (OSError, ValueError) as e:
         raise EvalInputError(f"{path}: cannot be read as .npy ({e})") from None
 
 
-def read_flow(path):
+def read_flow(path: str) -> np.ndarray:
     """Prediction flow from a KITTI PNG, a .flo or a .npy ((H, W, 2) or (2, H, W))."""
     if path.endswith(".png"):
         return io.read_kitti_flow_png(path)[0]
@@ -52,7 +53,7 @@ def read_flow(path):
         raise EvalInputError(str(e)) from None
 
 
-def depth_file_pairs(gt, pred):
+def depth_file_pairs(gt: str, pred: str) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
     """Yields (name, gt_depth, pred_array) for the depth layouts (see the depth help)."""
     io_stack = gt.endswith(".npz") or gt.endswith(".npy")
     if io_stack:
@@ -86,7 +87,7 @@ def depth_file_pairs(gt, pred):
         yield name, np.asarray(g, np.float64), np.squeeze(np.asarray(p, np.float64))
 
 
-def kitti_flow_files(gt):
+def kitti_flow_files(gt: str) -> tuple[str, str, list[str]]:
     require(gt, "folder")
     occ_dir, noc_dir = os.path.join(gt, "flow_occ"), os.path.join(gt, "flow_noc")
     ref = occ_dir if os.path.isdir(occ_dir) else noc_dir
@@ -98,7 +99,7 @@ def kitti_flow_files(gt):
     return occ_dir, noc_dir, names
 
 
-def predicted_flow_path(pred, stem):
+def predicted_flow_path(pred: str, stem: str) -> str:
     for base in (pred, os.path.join(pred, "flow")):
         for ext in (".png", ".flo", ".npy"):
             if os.path.isfile(os.path.join(base, stem + ext)):
@@ -107,7 +108,7 @@ def predicted_flow_path(pred, stem):
                          f"(or {pred}/flow/...) exists")
 
 
-def read_poses(path):
+def read_poses(path: str) -> tuple[np.ndarray | None, np.ndarray]:
     """12 floats per line, or kitti-odom-eval's "index + 12 floats": (frame_ids or None, poses)."""
     require(path)
     with open(path) as f:

@@ -12,13 +12,16 @@ benchmarks) and the trivial baselines beside them.
   frame) against the moving objects, scores pooled over pixels.
 """
 import math
+from typing import Any
 
 import numpy as np
 import torch
 
 from .. import metrics
 from ..geometry import invert_transform
+from ..data.synthetic import SyntheticSnippets
 from ..hmp import parse_motion
+from ..runs import Networks
 
 DEPTH_CAP = 80.0
 # What eval.json says of the protocol (epc.train's and `epc.eval synthetic`'s).
@@ -35,7 +38,8 @@ def _median_scale(pred, gt):
     return float(np.median(gt[mask]) / np.median(pred[mask])) if mask.any() else 1.0
 
 
-def evaluate_networks(nets, dataset, batch_size=4, max_batches=None, moving_threshold=metrics.SYNTHETIC_MOVING_THRESHOLD):
+def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: int = 4, max_batches: int | None = None,
+                      moving_threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD) -> dict[str, dict[str, float]]:
     """All metrics of the networks (an epc.runs.Networks, which puts them in eval mode) on a
     SyntheticSnippets dataset. Returns the eval.json layout."""
     depth_acc = metrics.MeanAccumulator()
@@ -132,7 +136,7 @@ class _FlowSplits:
         return {f"epe_{k}": (s / c if c else float("nan")) for k, (s, c) in self.sums.items()}
 
 
-def baselines(train_dataset, test_dataset):
+def baselines(train_dataset: SyntheticSnippets, test_dataset: SyntheticSnippets) -> dict[str, dict[str, float]]:
     """Constant depth (the training median), zero flow, identity pose, all-static mask."""
     train_depth = torch.cat([s["depth"].flatten() for s in train_dataset.sequences])
     median = float(train_depth[(train_depth > metrics.MIN_DEPTH) & (train_depth < DEPTH_CAP)].median())
@@ -156,7 +160,7 @@ def baselines(train_dataset, test_dataset):
     }
 
 
-def print_results(result):
+def print_results(result: dict[str, Any]) -> None:
     """The results table of a synthetic run: the final networks, the baselines and each flow stage's
     evaluation (the eval.json layout of epc.train)."""
     rows = [("depth", "abs_rel"), ("depth", "sq_rel"), ("depth", "rmse"), ("depth", "rmse_log"), ("depth", "a1"),
