@@ -3,10 +3,12 @@ camera trajectory of every frame, written as pictures and arrays (``python -m ep
 command line; its help describes the outputs)."""
 import math
 import os
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 
 import cv2
 import numpy as np
 import torch
+from torch import nn
 
 from .data import io
 from .data.base import resize_image
@@ -36,7 +38,7 @@ class FrameSource:
     float32 (H, W, 3) RGB in [0, 1]. ``total`` is the frame count (a video's is the container's
     estimate); ``names`` what each frame came from, for messages."""
 
-    def __init__(self, path):
+    def __init__(self, path: str) -> None:
         self.path, self.video = path, None
         if os.path.isdir(path):
             files = sorted(f for f in os.listdir(path) if os.path.splitext(f)[1].lower() in FRAME_EXTENSIONS
@@ -57,7 +59,7 @@ class FrameSource:
             self.video, self.kind = cap, "video"
             self.total = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0) or None
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[tuple[str, np.ndarray]]:
         if self.video is None:
             for f in self.files:
                 try:
@@ -81,7 +83,7 @@ class FrameSource:
             raise InputError(f"{self.path}: cv2.VideoCapture opened it but decoded no frame")
 
 
-def parse_intrinsics(text):
+def parse_intrinsics(text: str) -> np.ndarray:
     try:
         fx, fy, cx, cy = (float(v) for v in text.split(","))
     except ValueError:
@@ -91,12 +93,12 @@ def parse_intrinsics(text):
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
 
 
-def write_rgb(path, rgb):
+def write_rgb(path: str, rgb: np.ndarray) -> None:
     if not cv2.imwrite(path, np.ascontiguousarray(rgb[..., ::-1])):
         raise OSError(f"{path}: cv2.imwrite failed")
 
 
-def draw_trajectory(poses, path, size=512, margin=40):
+def draw_trajectory(poses: np.ndarray, path: str, size: int = 512, margin: int = 40) -> None:
     """Top view of camera-to-world poses (N, 4, 4): x to the right, z up the picture, equal
     scales; start in green, end in red; the label gives the extent in the network's depth units."""
     xz = poses[:, [0, 2], 3].astype(np.float64)
@@ -124,7 +126,9 @@ class Predictor:
     """Runs the networks frame by frame over a sliding window of three frames, so memory does
     not grow with the length of a video."""
 
-    def __init__(self, nets, net_size, device, K_input, fov, alpha_s, moving_threshold, out_dir):
+    def __init__(self, nets: Mapping[str, nn.Module], net_size: Sequence[int], device: str | torch.device,
+                 K_input: np.ndarray | None, fov: float, alpha_s: float, moving_threshold: float,
+                 out_dir: str) -> None:
         self.nets = Networks(nets, net_size, device)   # the same network runner as epc.eval --checkpoint
         self.net_size, self.device = net_size, device
         self.K_input, self.fov = K_input, fov
@@ -133,7 +137,7 @@ class Predictor:
         self.counts = {"depth": 0, "flow": 0, "visibility": 0, "moving": 0}
         self.steps = []   # T_{t -> t+1}, (4, 4) float64
 
-    def tensor(self, rgb, name):
+    def tensor(self, rgb: np.ndarray, name: str) -> torch.Tensor:
         if self.input_size is None:
             self.input_size = rgb.shape[:2]
             H, W = self.input_size
@@ -146,13 +150,14 @@ class Predictor:
         small = resize_image(rgb, *self.net_size)
         return torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1)))[None].to(self.device)
 
-    def write_depth(self, t, depth):
+    def write_depth(self, t: int, depth: torch.Tensor) -> None:
         full = resize_map(depth, self.input_size).astype(np.float32)
         np.save(os.path.join(self.out, "depth", f"{t:06d}.npy"), full)
         write_rgb(os.path.join(self.out, "depth", f"{t:06d}.png"), colorize_depth(full))
         self.counts["depth"] += 1
 
-    def pair(self, t, x_prev, x_t, x_next, depth_t, depth_next, rgb):
+    def pair(self, t: int, x_prev: torch.Tensor, x_t: torch.Tensor, x_next: torch.Tensor, depth_t: torch.Tensor,
+             depth_next: torch.Tensor, rgb: np.ndarray) -> None:
         """Flow t -> t+1, the pose T_{t->t+1} and the HMP of frame t against t+1."""
         flow_ts, flow_st = self.nets.flows(x_t, x_next)
         T = self.nets.poses(x_t, x_prev, x_next)[:, 1]
@@ -177,7 +182,8 @@ class Predictor:
             self.counts[key] += 1
 
     @torch.no_grad()
-    def run(self, frames, total=None, progress=True):
+    def run(self, frames: Iterable[tuple[str, np.ndarray]], total: int | None = None,
+            progress: bool = True) -> tuple[int, np.ndarray | None]:
         """frames: iterable of (name, float32 (H, W, 3) RGB); returns (frame count, poses or None)."""
         os.makedirs(os.path.join(self.out, "depth"), exist_ok=True)
         bar = ProgressBar("epc.predict", total, "frames", progress and (total or 2) > 1)

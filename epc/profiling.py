@@ -5,6 +5,8 @@ import dataclasses
 import resource
 import statistics
 import time
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 
@@ -21,7 +23,7 @@ STAGES = {"1": "1_depth_motion", "2": "2_flow", "3a": "3a_depth_round1", "3b": "
 OPERATORS = ("warp", "splat", "cost_volume", "rigid_flow", "structural_cost")
 
 
-def make_config(height, width, precision, width_multiplier):
+def make_config(height: int, width: int, precision: str, width_multiplier: float) -> cfg.TrainConfig:
     config = cfg.preset("kitti-mono")
     config.data.height, config.data.width, config.precision = height, width, precision
     m = config.model
@@ -29,7 +31,7 @@ def make_config(height, width, precision, width_multiplier):
     return config
 
 
-def make_batch(config, seed=0):
+def make_batch(config: cfg.TrainConfig, seed: int = 0) -> dict[str, torch.Tensor]:
     """A batch of the synthetic world's layout with random images (timing does not depend on content)."""
     g = torch.Generator().manual_seed(seed)
     B, H, W = config.data.batch_size, config.data.height, config.data.width
@@ -67,7 +69,8 @@ def _network_backward(outputs, leaves):
         torch.autograd.backward([o for o, _ in pairs], [g for _, g in pairs])
 
 
-def cut_step(nets, batch, stage, config, optimizer):
+def cut_step(nets: tr.Nets, batch: tr.Batch, stage: cfg.StageConfig, config: cfg.TrainConfig,
+             optimizer: torch.optim.Optimizer) -> dict[str, float]:
     """One step with the graph cut between networks and losses; returns {part: seconds}."""
     weights = tr.stage_weights(stage, config)
     need_depth, need_flow = needed_networks(weights)
@@ -91,7 +94,8 @@ def cut_step(nets, batch, stage, config, optimizer):
     return t
 
 
-def full_step(nets, batch, stage, config, optimizer):
+def full_step(nets: tr.Nets, batch: tr.Batch, stage: cfg.StageConfig, config: cfg.TrainConfig,
+              optimizer: torch.optim.Optimizer) -> None:
     """The step epc.train runs (train_step: losses, backward, gradient check, Adam)."""
     tr.train_step(nets, nets, tr.trained_networks(stage), optimizer, batch, stage, config, step=0)
 
@@ -106,7 +110,8 @@ def _operator_of(event_name):
     return None
 
 
-def profile_scopes(nets, batch, stage, config, optimizer):
+def profile_scopes(nets: tr.Nets, batch: tr.Batch, stage: cfg.StageConfig, config: cfg.TrainConfig,
+                   optimizer: torch.optim.Optimizer) -> dict[str, float]:
     """Seconds per profiler scope of one full step: epc::* operators and the loss scopes."""
     from torch.profiler import ProfilerActivity, profile
 
@@ -124,7 +129,8 @@ def profile_scopes(nets, batch, stage, config, optimizer):
     return out
 
 
-def bench_one(height, width, precisions, stages, repeats, width_multiplier, threads):
+def bench_one(height: int, width: int, precisions: Sequence[str], stages: Sequence[str], repeats: int,
+              width_multiplier: float, threads: int | None) -> list[dict[str, Any]]:
     """All stages at one size, in this process, for each precision. The precisions' steps are
     interleaved (fp32, bf16, fp32, bf16, ...) on the same networks, so that a drift in the
     machine's speed meets both alike and
