@@ -27,12 +27,14 @@ import argparse
 import json
 import subprocess
 import sys
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 from . import profiling
 from .models import INPUT_MULTIPLE
 
 
-def print_result(r):
+def print_result(r: Mapping[str, Any]) -> None:
     print(f"\n{r['size']}  {r['precision']}  batch {r['batch']}  width x{r['width']}  {r['threads']} threads  "
           f"peak RSS {r['peak_rss_mb']:.0f} MB (the size's process)")
     for key, s in r["stages"].items():
@@ -42,7 +44,7 @@ def print_result(r):
             print(f"      {part:<32}{seconds * 1e3:9.1f} ms")
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=["step"], help="what to benchmark (step: one training step per stage)")
     parser.add_argument("--sizes", nargs="+", default=["128x416", "256x832"], help="HxW, multiples of 8")

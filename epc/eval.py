@@ -21,6 +21,8 @@ import json
 import math
 import os
 import sys
+from collections.abc import Sequence
+from typing import Any
 
 from . import metrics as ev
 from .protocols.benchmarks import CHECKPOINT_TASKS, NOT_AVAILABLE, TASKS
@@ -36,7 +38,7 @@ def _fmt(v, counts=False):
     return str(v)
 
 
-def print_table(title, rows, counts=False):
+def print_table(title: str, rows: Sequence[tuple[str, Any]], counts: bool = False) -> None:
     """rows: list of (name, value); prints an aligned two-column table (counts: integers as such)."""
     print(title)
     width = max((len(k) for k, _ in rows), default=0)
@@ -60,7 +62,7 @@ def _finish(args, result):
     return result
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m epc.eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="task", required=True, metavar="TASK")
@@ -142,7 +144,7 @@ def build_parser():
     return p
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.task != "synthetic":

@@ -50,6 +50,7 @@ import argparse
 import itertools
 import os
 import sys
+from collections.abc import Sequence
 
 import torch
 
@@ -59,7 +60,7 @@ from .prediction import FrameSource, InputError, Predictor, parse_intrinsics
 from .runs import parse_size
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m epc.predict", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", required=True, help="run directory of epc.train or its checkpoint.pt")

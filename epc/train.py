@@ -17,12 +17,13 @@ import argparse
 import math
 import os
 import sys
+from collections.abc import Sequence
 
 from . import config as cfg
 from .training import NonFiniteLoss, train
 
 
-def main(argv=None):
+def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", default="default", help="default | kitti-mono | kitti-stereo")
     parser.add_argument("--config", help="YAML or JSON file with (part of) the configuration")
