@@ -26,6 +26,7 @@ import os
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = [
     "DataFileError", "read_kitti_flow_png", "write_kitti_flow_png", "read_flo", "write_flo",
@@ -47,7 +48,7 @@ KITTI_DISP_SCALE = 256.0        # KITTI disparity PNG: value = disparity * 256, 
 class DataFileError(ValueError):
     """A data file exists but cannot be used; the message starts with the file's path."""
 
-    def __init__(self, path, problem):
+    def __init__(self, path: str, problem: str) -> None:
         self.path = str(path)
         self.problem = problem
         super().__init__(f"{path}: {problem}")
@@ -73,7 +74,7 @@ def _imread(path, flags):
 # Images
 # ---------------------------------------------------------------------------------------------
 
-def read_image(path):
+def read_image(path: str) -> np.ndarray:
     """An image file as float32 (H, W, 3) RGB in [0, 1].
 
     Grey images are repeated to three channels; 16-bit images are divided by 65535.
@@ -93,7 +94,7 @@ def read_image(path):
     return (rgb.astype(np.float32) / np.float32(scale)).astype(np.float32)
 
 
-def read_png_mask(path):
+def read_png_mask(path: str) -> np.ndarray:
     """A single-channel 8/16-bit mask PNG as bool (H, W): True where the value is > 0.
 
     Used for Sintel occlusions/invalid masks (255 = set) and KITTI obj_map (0 = background).
@@ -108,7 +109,7 @@ def read_png_mask(path):
 # Optical flow
 # ---------------------------------------------------------------------------------------------
 
-def read_kitti_flow_png(path):
+def read_kitti_flow_png(path: str) -> tuple[np.ndarray, np.ndarray]:
     """A KITTI 2012/2015 flow PNG.
 
     Returns (flow float32 (H, W, 2) in pixels, valid bool (H, W)). File channels (R, G, B) =
@@ -128,7 +129,7 @@ def read_kitti_flow_png(path):
     return flow.astype(np.float32), valid
 
 
-def write_kitti_flow_png(path, flow, valid=None):
+def write_kitti_flow_png(path: str, flow: ArrayLike, valid: ArrayLike | None = None) -> None:
     """Writes flow (H, W, 2) pixels as a KITTI flow PNG (uint16, R = u*64 + 2^15, G = v, B = valid).
 
     valid: bool (H, W); default = every pixel whose flow is finite. Values are rounded and clipped
@@ -149,7 +150,7 @@ def write_kitti_flow_png(path, flow, valid=None):
         raise OSError(f"{path}: cv2.imwrite failed")
 
 
-def read_flo(path):
+def read_flo(path: str) -> np.ndarray:
     """A Middlebury / MPI-Sintel .flo file as float32 (H, W, 2).
 
     Layout: float32 magic 202021.25, int32 width, int32 height, then H*W (u, v) float32 pairs,
@@ -175,7 +176,7 @@ def read_flo(path):
     return np.frombuffer(data, dtype="<f4", offset=12).reshape(h, w, 2).astype(np.float32)
 
 
-def write_flo(path, flow):
+def write_flo(path: str, flow: ArrayLike) -> None:
     """Writes flow (H, W, 2) as a .flo file (magic 202021.25, int32 w, int32 h, float32 u,v)."""
     flow = np.asarray(flow)
     if flow.ndim != 3 or flow.shape[2] != 2:
@@ -187,7 +188,7 @@ def write_flo(path, flow):
         f.write(np.ascontiguousarray(flow, dtype="<f4").tobytes())
 
 
-def flo_unknown_mask(flow):
+def flo_unknown_mask(flow: ArrayLike) -> np.ndarray:
     """bool (H, W): True where a .flo pixel is unknown (|u| or |v| > 1e9, or not finite)."""
     flow = np.asarray(flow)
     bad = ~np.isfinite(flow) | (np.abs(np.nan_to_num(flow, nan=0.0)) > FLO_UNKNOWN_THRESHOLD)
@@ -198,7 +199,7 @@ def flo_unknown_mask(flow):
 # Disparity
 # ---------------------------------------------------------------------------------------------
 
-def read_kitti_disparity_png(path):
+def read_kitti_disparity_png(path: str) -> tuple[np.ndarray, np.ndarray]:
     """A KITTI disparity PNG (uint16, one channel): (disp float32 (H, W) px, valid bool (H, W)).
 
     disparity = value / 256; value 0 = invalid (its disparity is returned as 0).
@@ -211,7 +212,7 @@ def read_kitti_disparity_png(path):
     return (img.astype(np.float32) / np.float32(KITTI_DISP_SCALE)), img > 0
 
 
-def write_kitti_disparity_png(path, disp, valid=None):
+def write_kitti_disparity_png(path: str, disp: ArrayLike, valid: ArrayLike | None = None) -> None:
     """Writes disparity (H, W) px as a KITTI disparity PNG (uint16 value = round(disp * 256)).
 
     valid: bool (H, W); default = finite and > 0. Valid pixels are written as at least 1 (so a
@@ -261,7 +262,7 @@ def _to_4x4(rows12):
     return out
 
 
-def read_kitti_poses(path):
+def read_kitti_poses(path: str) -> np.ndarray:
     """A KITTI odometry pose file as float64 (N, 4, 4).
 
     One line per frame: 12 floats, the row-major 3x4 [R | t] (camera-to-world: camera i in the
@@ -271,7 +272,7 @@ def read_kitti_poses(path):
     return _to_4x4(_read_number_lines(path, (12,)))
 
 
-def read_kitti_poses_indexed(path):
+def read_kitti_poses_indexed(path: str) -> tuple[np.ndarray, np.ndarray]:
     """kitti-odom-eval's estimate layout "frame_index + 12 floats" per line.
 
     Returns (indices int64 (N,), poses float64 (N, 4, 4)).
@@ -280,7 +281,7 @@ def read_kitti_poses_indexed(path):
     return rows[:, 0].astype(np.int64), _to_4x4(rows[:, 1:])
 
 
-def write_kitti_poses(path, poses):
+def write_kitti_poses(path: str, poses: ArrayLike) -> None:
     """Writes poses (N, 4, 4) or (N, 3, 4) as 12 floats per line (row-major 3x4), %.9e."""
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)):
@@ -292,7 +293,7 @@ def write_kitti_poses(path, poses):
 # Calibration and LiDAR
 # ---------------------------------------------------------------------------------------------
 
-def read_calib_file(path):
+def read_calib_file(path: str) -> dict[str, np.ndarray]:
     """A "key: floats" calibration file as dict[str, float64 1-D array].
 
     Reads KITTI raw calib_cam_to_cam.txt / calib_velo_to_cam.txt, object calib/*.txt (P0..P3,
@@ -327,7 +328,7 @@ def _calib_entry(calib, key, path, size):
     return value
 
 
-def read_velodyne(path):
+def read_velodyne(path: str) -> np.ndarray:
     """A KITTI Velodyne scan (.bin) as float32 (N, 4): x forward, y left, z up (m), reflectance."""
     _require_file(path)
     size = os.path.getsize(path)
@@ -343,7 +344,7 @@ def _stereo_pair(camera):
     return (0, 1) if camera < 2 else (2, 3)
 
 
-def kitti_raw_intrinsics(calib_dir, camera=2):
+def kitti_raw_intrinsics(calib_dir: str, camera: int = 2) -> tuple[np.ndarray, tuple[int, int], float]:
     """Intrinsics of a KITTI raw camera from ``calib_dir/calib_cam_to_cam.txt``.
 
     Returns (K float64 (3, 3) = P_rect_0x[:, :3], image_size (W, H) ints from S_rect_0x,
@@ -354,7 +355,7 @@ def kitti_raw_intrinsics(calib_dir, camera=2):
     return kitti_cam_to_cam_intrinsics(os.path.join(calib_dir, "calib_cam_to_cam.txt"), camera)
 
 
-def kitti_cam_to_cam_intrinsics(path, camera=2):
+def kitti_cam_to_cam_intrinsics(path: str, camera: int = 2) -> tuple[np.ndarray, tuple[int, int], float]:
     """:func:`kitti_raw_intrinsics` for a calib_cam_to_cam file given by its path (the KITTI
     2015 ``calib_cam_to_cam/%06d.txt`` files share the raw layout)."""
     calib = read_calib_file(path)
@@ -367,7 +368,7 @@ def kitti_cam_to_cam_intrinsics(path, camera=2):
     return P[:, :3].copy(), (int(round(size[0])), int(round(size[1]))), float(baseline)
 
 
-def kitti_projection_intrinsics(path, camera=2):
+def kitti_projection_intrinsics(path: str, camera: int = 2) -> tuple[np.ndarray, float]:
     """(K float64 (3, 3), baseline_m) from a "P0: ... P3:" calib file (KITTI object, KITTI 2012
     calib/*.txt, odometry sequences/NN/calib.txt). K = Px[:, :3]; baseline of the stereo pair
     holding ``camera``, (P_left[0, 3] - P_right[0, 3]) / P_left[0, 0]. No image size is stored
@@ -390,7 +391,8 @@ def _scatter_nearest(rows, cols, depth, shape):
     return out.astype(np.float32)
 
 
-def velodyne_to_depth_raw(calib_dir, velo_path, camera=2, image_size=None, depth="velodyne_x"):
+def velodyne_to_depth_raw(calib_dir: str, velo_path: str, camera: int = 2, image_size: tuple[int, int] | None = None,
+                          depth: str = "velodyne_x") -> np.ndarray:
     """Sparse depth GT (H, W) float32 metres from a KITTI raw Velodyne scan (Eigen-split protocol).
 
     Exactly monodepth2's ``generate_depth_map`` (export_gt_depth.py calls it with
@@ -434,7 +436,8 @@ def velodyne_to_depth_raw(calib_dir, velo_path, camera=2, image_size=None, depth
     return _scatter_nearest(v[keep].astype(np.int64), u[keep].astype(np.int64), value[keep], (H, W))
 
 
-def project_velodyne_object(calib_path, velo_path, image_size, min_depth=0.1):
+def project_velodyne_object(calib_path: str, velo_path: str, image_size: tuple[int, int], min_depth: float = 0.1
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Projects a KITTI object-benchmark scan into image 2 (object calib layout).
 
     x_img = P2 @ R0_rect (4x4) @ Tr_velo_to_cam (4x4) @ [x y z 1]^T. Keeps points with camera
@@ -463,7 +466,8 @@ def project_velodyne_object(calib_path, velo_path, image_size, min_depth=0.1):
     return uv[keep], z[keep], velo[keep]
 
 
-def velodyne_to_depth_object(calib_path, velo_path, image_size, depth="camera_z", min_depth=0.1):
+def velodyne_to_depth_object(calib_path: str, velo_path: str, image_size: tuple[int, int], depth: str = "camera_z",
+                             min_depth: float = 0.1) -> np.ndarray:
     """Sparse depth (H, W) float32 metres from a KITTI object scan and its calib file.
 
     Points from :func:`project_velodyne_object`; pixel = floor(u), floor(v) (the pixel that
@@ -485,7 +489,7 @@ def velodyne_to_depth_object(calib_path, velo_path, image_size, depth="camera_z"
 # MPI-Sintel camera files
 # ---------------------------------------------------------------------------------------------
 
-def read_sintel_cam(path):
+def read_sintel_cam(path: str) -> tuple[np.ndarray, np.ndarray]:
     """An MPI-Sintel camdata_left/*.cam file: (K float64 (3, 3), extrinsic float64 (3, 4)).
 
     Layout: float32 magic 202021.25, then the 3x3 intrinsic and the 3x4 world-to-camera matrix
