@@ -15,6 +15,7 @@ import warnings
 import cv2
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from .. import geometry
 from . import io
@@ -46,7 +47,7 @@ def to_chw(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
 
 
-def to_map(a, dtype: torch.dtype | None = None) -> torch.Tensor:
+def to_map(a: ArrayLike, dtype: torch.dtype | None = None) -> torch.Tensor:
     """(H, W) or (H, W, C) array -> (C, H, W) tensor (C = 1 for (H, W)), cast to dtype if given."""
     a = np.asarray(a)
     if a.ndim == 2:
@@ -65,7 +66,7 @@ class SnippetDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, height: int | None, width: int | None, stereo: bool = False, skip_bad: bool = False,
-                 verify: bool = False):
+                 verify: bool = False) -> None:
         if (height is None) != (width is None):
             raise ValueError("give both height and width, or neither (keep the stored size)")
         self.height = None if height is None else int(height)

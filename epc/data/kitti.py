@@ -33,6 +33,7 @@ Example::
 import hashlib
 import os
 import re
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import torch
@@ -46,7 +47,7 @@ SPLITS_DIR = os.path.join(os.path.dirname(__file__), "splits")
 _STEREO_PARTNER = {0: 1, 1: 0, 2: 3, 3: 2}
 
 
-def split_path(name, filename):
+def split_path(name: str, filename: str) -> str:
     """Path of a split list shipped with epc: ``split_path("eigen", "test_files.txt")``.
 
     Shipped (see splits/eigen/README.txt): eigen/test_files.txt (697 frames),
@@ -94,7 +95,7 @@ def _parse_raw_split_line(line, path, lineno, cameras):
                                  f"or 'date drive N [l|r]'): {line[:80]!r}")
 
 
-def read_static_frames(path):
+def read_static_frames(path: str) -> set[tuple[str, int]]:
     """SfMLearner's static_frames.txt ("date drive frame" lines) -> set of (drive, frame int)."""
     out = set()
     for i, line in enumerate(_read_lines(path), 1):
@@ -120,8 +121,9 @@ def _drive_of(name):
     return name.split("/")[1].replace("_sync", "")
 
 
-def kitti_training_snippets(root, height, width, split="eigen_zhou", split_file=None, allow_test_drives=False,
-                            **kwargs):
+def kitti_training_snippets(root: str, height: int | None, width: int | None, split: str = "eigen_zhou",
+                            split_file: str | None = None, allow_test_drives: bool = False,
+                            **kwargs) -> "KittiRawSnippets":
     """The KITTI raw training set of the kitti presets.
 
     split "eigen_zhou" (the paper's, SfMLearner's): the drives of the 28 Eigen test scenes left out and
@@ -178,9 +180,11 @@ class KittiRawSnippets(SnippetDataset):
       keyed by drive, frame, camera, depth mode and image size) and read back on later runs.
     """
 
-    def __init__(self, root, split_file, height, width, stereo=False, cameras=(2, 3),
-                 static_frames=None, exclude_scenes=None, edge="skip", with_depth_gt=False,
-                 depth="velodyne_x", skip_bad=False, verify=False, depth_cache_dir=None):
+    def __init__(self, root: str, split_file: str | None, height: int | None, width: int | None, stereo: bool = False,
+                 cameras: Sequence[int] = (2, 3), static_frames: str | None = None,
+                 exclude_scenes: str | Iterable[str] | None = None, edge: str = "skip", with_depth_gt: bool = False,
+                 depth: str = "velodyne_x", skip_bad: bool = False, verify: bool = False,
+                 depth_cache_dir: str | None = None) -> None:
         super().__init__(height, width, stereo, skip_bad, verify)
         if edge not in ("skip", "repeat"):
             raise ValueError(f"edge must be 'skip' or 'repeat', got {edge!r}")
@@ -364,8 +368,9 @@ class KittiFlow(SnippetDataset):
     either, building fails naming the missing calib file.
     """
 
-    def __init__(self, root, height, width, stereo=False, K=None, baseline=None,
-                 require_previous=False, skip_bad=False, verify=False):
+    def __init__(self, root: str, height: int | None, width: int | None, stereo: bool = False,
+                 K: np.ndarray | None = None, baseline: float | None = None, require_previous: bool = False,
+                 skip_bad: bool = False, verify: bool = False) -> None:
         super().__init__(height, width, stereo, skip_bad, verify)
         self.root = root
         left = "image_2" if os.path.isdir(os.path.join(root, "image_2")) else "colored_0"
@@ -456,8 +461,9 @@ class KittiOdometry(SnippetDataset):
     frame number.
     """
 
-    def __init__(self, root, sequences, height, width, stereo=False, camera=2,
-                 snippet_length=3, skip_bad=False, verify=False):
+    def __init__(self, root: str, sequences: Sequence[str | int], height: int | None, width: int | None,
+                 stereo: bool = False, camera: int = 2, snippet_length: int = 3, skip_bad: bool = False,
+                 verify: bool = False) -> None:
         super().__init__(height, width, stereo, skip_bad, verify)
         if snippet_length < 3 or snippet_length % 2 == 0:
             raise ValueError(f"snippet_length must be odd and >= 3, got {snippet_length}")

@@ -15,6 +15,7 @@ Example::
 import math
 import os
 import re
+from collections.abc import Iterable
 
 import cv2
 import numpy as np
@@ -30,7 +31,7 @@ DEFAULT_FOV_DEG = 75.0
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
 
 
-def intrinsics_from_fov(width, height, fov_deg=DEFAULT_FOV_DEG):
+def intrinsics_from_fov(width: float, height: float, fov_deg: float = DEFAULT_FOV_DEG) -> np.ndarray:
     """K (3, 3) float64 of a pinhole camera with square pixels and horizontal field of view
     fov_deg: fx = fy = W / (2 tan(fov / 2)), cx = W / 2, cy = H / 2."""
     if not 0 < fov_deg < 180:
@@ -70,9 +71,10 @@ class Sintel(_FovDefault, SnippetDataset):
     K argument, else the DEFAULT_FOV_DEG default; ``self.intrinsics_source`` says which.
     """
 
-    def __init__(self, root, height, width, pass_name="final", split="training", scenes=None,
-                 K=None, fov_deg=None, require_previous=False, stereo=False, skip_bad=False,
-                 verify=False):
+    def __init__(self, root: str, height: int | None, width: int | None, pass_name: str = "final",
+                 split: str = "training", scenes: Iterable[str] | None = None, K: np.ndarray | None = None,
+                 fov_deg: float | None = None, require_previous: bool = False, stereo: bool = False,
+                 skip_bad: bool = False, verify: bool = False) -> None:
         if stereo:
             raise ValueError("Sintel loader: stereo is not supported")
         super().__init__(height, width, False, skip_bad, verify)
@@ -143,8 +145,9 @@ class Make3D(_FovDefault, SnippetDataset):
     scipy (not a dependency of epc): without it, building raises ImportError saying so.
     """
 
-    def __init__(self, root, height, width, image_dir="Test134", depth_dir="Gridlaserdata",
-                 K=None, fov_deg=None, skip_bad=False, verify=False):
+    def __init__(self, root: str, height: int | None, width: int | None, image_dir: str = "Test134",
+                 depth_dir: str = "Gridlaserdata", K: np.ndarray | None = None, fov_deg: float | None = None,
+                 skip_bad: bool = False, verify: bool = False) -> None:
         try:
             import scipy.io  # noqa: F401
         except ImportError as e:
@@ -200,8 +203,8 @@ class FrameFolderSnippets(_FovDefault, SnippetDataset):
     default, or ``fov_deg``. The first and last frame are only used as neighbours.
     """
 
-    def __init__(self, folder, height, width, K=None, fov_deg=None, skip_bad=False,
-                 verify=False):
+    def __init__(self, folder: str, height: int | None, width: int | None, K: np.ndarray | None = None,
+                 fov_deg: float | None = None, skip_bad: bool = False, verify: bool = False) -> None:
         super().__init__(height, width, False, skip_bad, verify)
         self.user_K = None if K is None else np.asarray(K, dtype=np.float64)
         self.fov_deg = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
@@ -225,7 +228,8 @@ class VideoSnippets(_FovDefault, torch.utils.data.Dataset):
     that cannot be opened, or holds fewer than 3 frames, raises an error naming it.
     """
 
-    def __init__(self, path, height, width, K=None, fov_deg=None, max_frames=None):
+    def __init__(self, path: str, height: int | None, width: int | None, K: np.ndarray | None = None,
+                 fov_deg: float | None = None, max_frames: int | None = None) -> None:
         io._require_file(path)
         self.user_K = None if K is None else np.asarray(K, dtype=np.float64)
         self.fov_deg = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
@@ -250,10 +254,10 @@ class VideoSnippets(_FovDefault, torch.utils.data.Dataset):
         K0 = self._default_K(self.orig_size, None)
         self.K = torch.from_numpy(scale_intrinsics_to_size(K0, self.orig_size, self.size)).float()
 
-    def __len__(self):
+    def __len__(self) -> int:
         return len(self.frames) - 2
 
-    def __getitem__(self, i):
+    def __getitem__(self, i: int) -> dict:
         if not 0 <= i < len(self):
             raise IndexError(i)
         f = lambda j: to_chw(self.frames[j].astype(np.float32) / 255.0)  # noqa: E731
