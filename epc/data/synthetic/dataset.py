@@ -18,7 +18,7 @@ class SyntheticSnippets(torch.utils.data.Dataset):
     """
 
     def __init__(self, split: str = "train", num_sequences: int = 4, frames_per_sequence: int = 20, height: int = 128,
-                 width: int = 416, stereo: bool = False, cache_dir: str | None = None, **options):
+                 width: int = 416, stereo: bool = False, cache_dir: str | None = None, **options) -> None:
         if split not in ("train", "test"):
             raise ValueError(f"SyntheticSnippets: split must be 'train' or 'test', got {split!r}")
         if frames_per_sequence < 3:
