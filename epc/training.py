@@ -98,7 +98,8 @@ def motion_outputs(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg
     return [pose_vec_to_mat(vec[:, k].float()) for k in range(2)]
 
 
-def flow_outputs(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig) -> tuple[PerSource, PerSource]:
+def flow_outputs(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig
+                 ) -> tuple[PerSource, PerSource]:
     """(F_{t->s}, F_{s->t}) per source, 4 scales each: both directions for both sources in one
     call, sharing the feature pyramids."""
     target, sources = batch["target"], batch["sources"]
