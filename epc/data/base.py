@@ -15,14 +15,16 @@ import warnings
 import cv2
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from .. import geometry
 from . import io
 
-__all__ = ["scale_intrinsics", "resize_image", "to_chw", "to_map", "SnippetDataset"]
+__all__ = ["scale_intrinsics_to_size", "resize_image", "to_chw", "to_map", "SnippetDataset"]
 
 
-def scale_intrinsics(K: np.ndarray | torch.Tensor, orig_size: tuple[int, int], new_size: tuple[int, int]) -> np.ndarray:
+def scale_intrinsics_to_size(K: np.ndarray | torch.Tensor, orig_size: tuple[int, int],
+                             new_size: tuple[int, int]) -> np.ndarray:
     """K (3, 3) of an image of orig_size (H, W) rescaled to new_size (H, W): fx, cx by
     W_new / W_orig; fy, cy by H_new / H_orig. Returns a float64 copy."""
     K = torch.as_tensor(np.asarray(K, dtype=np.float64))
@@ -45,7 +47,7 @@ def to_chw(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
 
 
-def to_map(a, dtype: torch.dtype | None = None) -> torch.Tensor:
+def to_map(a: ArrayLike, dtype: torch.dtype | None = None) -> torch.Tensor:
     """(H, W) or (H, W, C) array -> (C, H, W) tensor (C = 1 for (H, W)), cast to dtype if given."""
     a = np.asarray(a)
     if a.ndim == 2:
@@ -64,7 +66,7 @@ class SnippetDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, height: int | None, width: int | None, stereo: bool = False, skip_bad: bool = False,
-                 verify: bool = False):
+                 verify: bool = False) -> None:
         if (height is None) != (width is None):
             raise ValueError("give both height and width, or neither (keep the stored size)")
         self.height = None if height is None else int(height)
@@ -138,7 +140,7 @@ class SnippetDataset(torch.utils.data.Dataset):
         sample["sources"] = torch.stack([to_chw(s) for s in sources]) if sources else \
             torch.zeros(0, 3, H, W)
         K = entry["K"] if entry.get("K") is not None else self._default_K(orig, entry)
-        sample["K"] = torch.from_numpy(scale_intrinsics(K, orig, (H, W))).float()
+        sample["K"] = torch.from_numpy(scale_intrinsics_to_size(K, orig, (H, W))).float()
         if self.stereo:
             sample["target_right"] = to_chw(resize_image(self._image(entry["right"], orig), H, W))
             sample["baseline"] = torch.tensor(entry["baseline"], dtype=torch.float32)
