@@ -8,7 +8,7 @@ The public entry points::
     parsed = epc.parse_motion(depth_t, depth_s, flow_ts, flow_st, K, T_ts, alpha_s=0.01)   # the HMP
     total, terms = epc.snippet_losses(...)                      # every loss term of a batch
     config, networks = epc.load_networks("runs/default")        # a trained run, ready for images
-    result = epc.train(epc.preset("default"), "runs/default")   # Algorithm 1 (python -m epc.train)
+    result = epc.training.train(epc.preset("default"), "runs/default")   # Algorithm 1 (python -m epc.train)
     epc.metrics.eval_depth_kitti(gt, pred)                      # the benchmarks' metrics
 
 Layers, lowest first (tests/test_layout.py checks that imports only go down): geometry,
@@ -23,8 +23,8 @@ from .hmp import ParsedMotion, parse_motion
 from .losses import LossTerms, LossWeights, snippet_losses, structural_cost
 from .models import DepthNet, MotionNet, OptFlowNet
 from .runs import Networks, load_networks, load_run
-from .training import train
+from . import training
 
 __all__ = ["DepthNet", "LossTerms", "LossWeights", "MotionNet", "Networks", "OptFlowNet", "ParsedMotion",
            "TrainConfig", "load_networks", "load_run", "metrics", "parse_motion", "preset", "snippet_losses",
-           "structural_cost", "train", "__version__"]
+           "structural_cost", "training", "__version__"]

@@ -13,8 +13,8 @@ import epc
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # the checkout, not an installed copy
 
 EXPORTS = ["DepthNet", "MotionNet", "OptFlowNet", "parse_motion", "ParsedMotion", "snippet_losses", "LossWeights",
-           "LossTerms", "structural_cost", "load_run", "load_networks", "Networks", "train", "preset", "TrainConfig",
-           "metrics", "__version__"]
+           "LossTerms", "structural_cost", "load_run", "load_networks", "Networks", "preset", "TrainConfig",
+           "metrics", "training", "__version__"]
 
 
 def epc_modules():
@@ -69,9 +69,8 @@ print(json.dumps([epc.__version__, inspect.ismodule(epc.metrics)]))
 
 
 def test_import_epc_exposes_the_entry_points():
-    # A fresh interpreter: importing the submodule epc.train (as other tests do) rebinds the name
-    # epc.train from the training function to that module.
-    callables = [n for n in EXPORTS if n not in ("metrics", "__version__")]
+    # A fresh interpreter: what `import epc` alone gives, before any test imports a submodule.
+    callables = [n for n in EXPORTS if n not in ("metrics", "training", "__version__")]
     out = subprocess.run([sys.executable, "-c", FRESH_IMPORT, json.dumps(callables)], capture_output=True,
                          text=True, check=True, cwd=ROOT).stdout.splitlines()
     found = json.loads(out[0])
