@@ -14,13 +14,16 @@ STAGE_KINDS = ("depth_motion", "flow")
 KITTI_SPLITS = ("eigen_zhou", "all")
 PRESETS = ("default", "kitti-mono", "kitti-stereo")
 PRECISIONS = ("fp32", "bf16")
+SOURCES = ("synthetic", "kitti", "video", "frames")
 MAX_PIXELS = 2**31 - 1   # the C++ operators index an image plane with 32-bit integers
 
 
 @dataclass
 class DataConfig:
-    source: str = "synthetic"          # "synthetic" (built in) or "kitti" (KITTI raw, needs root)
-    root: Optional[str] = None         # KITTI raw root for source = "kitti"
+    # "synthetic" (built in), "kitti" (KITTI raw), "video" (a video file or a folder of videos) or
+    # "frames" (a folder of frames or a folder of frame folders); all but synthetic need root.
+    source: str = "synthetic"
+    root: Optional[str] = None
     # KITTI training frames: "eigen_zhou" = every frame of the drives outside the 28 Eigen test drives,
     # SfMLearner's static frames removed (the paper's training set); "all" = every frame under root.
     split: str = "eigen_zhou"
@@ -34,6 +37,12 @@ class DataConfig:
     test_sequences: int = 2            # synthetic: held-out worlds (disjoint seeds)
     frames_per_sequence: int = 40
     cache_dir: Optional[str] = "~/.cache/epc/synthetic"
+    # Own footage (video, frames): [fx, fy, cx, cy] at the stored size, else a horizontal field of view
+    # (None: the loaders' 75 degrees); the last held_out_fraction of each video's frames (at least 3) is
+    # never trained on and scored by view synthesis at every stage end (0: no held-out part).
+    intrinsics: Optional[List[float]] = None
+    fov_deg: Optional[float] = None
+    held_out_fraction: float = 0.1
 
 
 @dataclass
@@ -308,10 +317,14 @@ def validate(config: TrainConfig) -> TrainConfig:
                          f"operators' 32-bit pixel indices allow ({MAX_PIXELS})")
     if d.batch_size < 1:
         raise ValueError(f"config: data.batch_size must be >= 1, got {d.batch_size}")
-    if d.source not in ("synthetic", "kitti"):
-        raise ValueError(f"config: data.source must be 'synthetic' or 'kitti', got {d.source!r}")
-    if d.source == "kitti" and not d.root:
-        raise ValueError("config: data.source = 'kitti' needs --data-root (the KITTI raw folder)")
+    if d.source not in SOURCES:
+        raise ValueError(f"config: data.source must be one of {', '.join(repr(s) for s in SOURCES)}, got {d.source!r}")
+    what = {"kitti": "the KITTI raw folder", "video": "a video file or a folder of videos",
+            "frames": "a folder of frames or a folder of frame folders"}
+    if d.source in what and not d.root:
+        raise ValueError(f"config: data.source = {d.source!r} needs --data-root ({what[d.source]})")
+    if d.source in ("video", "frames"):
+        _check_footage(d, what[d.source])
     if d.split not in KITTI_SPLITS:
         raise ValueError(f"config: data.split must be one of {KITTI_SPLITS}, got {d.split!r}")
     if d.source == "synthetic" and (d.train_sequences < 1 or d.test_sequences < 1 or d.frames_per_sequence < 5):
@@ -350,6 +363,23 @@ def validate(config: TrainConfig) -> TrainConfig:
         if value is not None and value < 1:
             raise ValueError(f"config: {name} must be >= 1, got {value}")
     return config
+
+
+def _check_footage(d, what):
+    """data.root, intrinsics, fov_deg and held_out_fraction of a video or frames source."""
+    if not os.path.exists(d.root) or (d.source == "frames" and not os.path.isdir(d.root)):
+        kind = "folder" if d.source == "frames" else "file or folder"
+        raise ValueError(f"config: data.root {d.root!r}: no such {kind} "
+                         f"(data.source = {d.source!r} reads {what})")
+    if d.stereo:
+        raise ValueError(f"config: data.source = {d.source!r} has no stereo partner (data.stereo must be false)")
+    if d.intrinsics is not None and (len(d.intrinsics) != 4 or not all(_positive(v) for v in d.intrinsics)):
+        raise ValueError(f"config: data.intrinsics must be 4 finite numbers > 0 [fx, fy, cx, cy] at the stored "
+                         f"size, got {d.intrinsics}")
+    if d.fov_deg is not None and not (math.isfinite(d.fov_deg) and 0 < d.fov_deg < 180):
+        raise ValueError(f"config: data.fov_deg must be in (0, 180) degrees, got {d.fov_deg}")
+    if not (math.isfinite(d.held_out_fraction) and 0 <= d.held_out_fraction < 1):
+        raise ValueError(f"config: data.held_out_fraction must be in [0, 1), got {d.held_out_fraction}")
 
 
 def _positive(value):

@@ -39,6 +39,8 @@ def build_networks(config: cfg.TrainConfig) -> dict[str, nn.Module]:
 
 
 def build_datasets(config: cfg.TrainConfig) -> tuple[Dataset, Dataset | None]:
+    """(training set, held-out set or None): synthetic worlds, KITTI raw (no held-out set), or one's own
+    video / frames (held out: the last data.held_out_fraction of each video's frames)."""
     d = config.data
     if d.source == "synthetic":
         cache = os.path.expanduser(d.cache_dir) if d.cache_dir else None
@@ -46,6 +48,9 @@ def build_datasets(config: cfg.TrainConfig) -> tuple[Dataset, Dataset | None]:
                       cache_dir=cache)
         return (SyntheticSnippets("train", d.train_sequences, **common),
                 SyntheticSnippets("test", d.test_sequences, **common))
+    if d.source in ("video", "frames"):   # one's own footage: the held-out part is its last frames
+        from .data.other import footage_snippets
+        return footage_snippets(d.root, d.source, d.height, d.width, d.intrinsics, d.fov_deg, d.held_out_fraction)
     from .data.kitti import kitti_training_snippets   # real data: no held-out synthetic evaluation
     return kitti_training_snippets(d.root, d.height, d.width, split=d.split, split_file=d.split_file,
                                    allow_test_drives=d.allow_test_drives, stereo=d.stereo), None

@@ -4,6 +4,7 @@ OptFlowNet with Algorithm 1 of EPC++, then evaluates them.
     python -m epc.train                          # built-in synthetic world, minutes on a CPU
     python -m epc.train --stereo                 # adds the stereo terms
     python -m epc.train --preset kitti-mono --data-root /data/kitti_raw   # Eigen/Zhou training split
+    python -m epc.train --set data.source=video --data-root drive.mp4    # your own footage
     python -m epc.train --config run.yaml --set data.height=96 --set stages.0.steps=50
     python -m epc.train --resume runs/default    # continues at the exact stage and step
     torchrun --nproc_per_node=2 -m epc.train ... # DistributedDataParallel (gloo on CPU)
@@ -33,7 +34,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR at its exact stage and step")
     parser.add_argument("--stereo", action="store_true", help="train with the stereo partner (stereo terms)")
     parser.add_argument("--precision", choices=cfg.PRECISIONS, help="fp32 (default) or bf16 (CPU autocast)")
-    parser.add_argument("--data-root", help="KITTI raw root (kitti presets)")
+    parser.add_argument("--data-root", help="data.root: KITTI raw root (kitti presets), a video or folder of videos "
+                        "(--set data.source=video), a folder of frames or of frame folders (data.source=frames)")
     parser.add_argument("--split-file", help="KITTI training frame list (default: every frame of the Eigen/Zhou "
                         "split, data.split; frames of the Eigen test drives are refused)")
     parser.add_argument("--steps-scale", type=float, default=1.0, help="multiply every stage's steps (quick runs)")

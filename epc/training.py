@@ -23,6 +23,7 @@ from .geometry import pose_vec_to_mat
 from .losses import LossTerms, LossWeights, needed_networks, needs_source_depth, snippet_losses
 from .progress import ProgressBar
 from .protocols.synthetic import PROTOCOL as SYNTHETIC_PROTOCOL, baselines, evaluate_networks, print_results
+from .protocols import video as video_protocol
 from .runs import CHECKPOINT, Networks, build_datasets, build_networks, load_checkpoint, save_checkpoint
 
 if TYPE_CHECKING:
@@ -219,8 +220,8 @@ def make_writer(out_dir: str, enabled: bool) -> "SummaryWriter | None":
     return SummaryWriter(os.path.join(out_dir, "tensorboard"))
 
 
-def log_pictures(writer: "SummaryWriter", nets: Nets, batch: Batch, global_step: int) -> None:
-    """Input, depth, flow (colour-coded), V and S of the first item of a batch."""
+def log_pictures(writer: "SummaryWriter", nets: Nets, batch: Batch, global_step: int, prefix: str = "") -> None:
+    """Input, depth, flow (colour-coded), V and S of the first item of a batch (tags after ``prefix``)."""
     from .visualize import colorize_depth, flow_to_color
     from .hmp import parse_motion
 
@@ -231,12 +232,42 @@ def log_pictures(writer: "SummaryWriter", nets: Nets, batch: Batch, global_step:
         vec = nets["motion"](torch.cat([target, batch["sources"][:1, 0], source], 1))
         parsed = parse_motion(1 / disp, 1 / nets["depth"](source)[0][:, :1], forward[0], backward[0], batch["K"][:1],
                               pose_vec_to_mat(vec[:, 1]), 0.01)
-    writer.add_image("input", target[0], global_step)
-    writer.add_image("depth", torch.from_numpy(colorize_depth(1 / disp[0, 0].numpy())).permute(2, 0, 1), global_step)
-    writer.add_image("flow", torch.from_numpy(flow_to_color(forward[0][0].permute(1, 2, 0).numpy())).permute(2, 0, 1),
+    writer.add_image(prefix + "input", target[0], global_step)
+    writer.add_image(prefix + "depth", torch.from_numpy(colorize_depth(1 / disp[0, 0].numpy())).permute(2, 0, 1),
                      global_step)
-    writer.add_image("visibility", parsed.visibility[0], global_step)
-    writer.add_image("moving_mask", parsed.moving_mask[0].clamp(0, 1), global_step)
+    writer.add_image(prefix + "flow",
+                     torch.from_numpy(flow_to_color(forward[0][0].permute(1, 2, 0).numpy())).permute(2, 0, 1),
+                     global_step)
+    writer.add_image(prefix + "visibility", parsed.visibility[0], global_step)
+    writer.add_image(prefix + "moving_mask", parsed.moving_mask[0].clamp(0, 1), global_step)
+
+
+def evaluate_held_out(config: cfg.TrainConfig, nets: Nets, test_set: Dataset, writer: "SummaryWriter | None",
+                      global_step: int) -> dict[str, Any]:
+    """A stage end's evaluation on the held-out set: the synthetic protocol's metrics, or on one's own
+    footage the view-synthesis errors (also to TensorBoard, with pictures of a held-out snippet)."""
+    networks = Networks(nets, (config.data.height, config.data.width))
+    if config.data.source == "synthetic":
+        return evaluate_networks(networks, test_set, config.data.batch_size, config.eval_batches)
+    result = video_protocol.evaluate_photometric(networks, test_set, config.data.batch_size, config.eval_batches)
+    if writer is not None:
+        for name, value in result["photometric"].items():
+            writer.add_scalar(f"held_out/photometric_{name}", value, global_step)
+        log_pictures(writer, nets, collate(test_set, [0]), global_step, prefix="held_out/")
+    return result
+
+
+def held_out_results(config: cfg.TrainConfig, results: Mapping[str, Any], train_set: Dataset, test_set: Dataset
+                     ) -> dict[str, Any]:
+    """eval.json: the latest stage's evaluation, the baselines, every stage's and the protocol."""
+    final = dict(list(results["stages"].values())[-1])
+    if config.data.source == "synthetic":
+        final["baselines"], final["protocol"] = baselines(train_set, test_set), dict(SYNTHETIC_PROTOCOL)
+    else:
+        final["baselines"] = video_protocol.baselines(test_set, config.data.batch_size, config.eval_batches)
+        final["protocol"] = dict(video_protocol.PROTOCOL)
+    final["stages"] = dict(results["stages"])
+    return final
 
 
 def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress: bool = True) -> dict[str, Any]:
@@ -325,8 +356,11 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
                 checkpoint(stage_index, step, optimizer)
         bar.close()
         if test_set is not None and writer_rank:
-            results["stages"][stage.name] = evaluate_networks(Networks(nets, (config.data.height, config.data.width)),
-                                                              test_set, config.data.batch_size, config.eval_batches)
+            results["stages"][stage.name] = evaluate_held_out(config, nets, test_set, writer,
+                                                              global_offset + stage.steps)
+            if config.data.source != "synthetic":   # a long run on one's footage shows each stage's result
+                with open(os.path.join(out_dir, "eval.json"), "w") as f:
+                    json.dump(held_out_results(config, results, train_set, test_set), f, indent=2)
         global_offset += stage.steps
         stage_index, step = stage_index + 1, 0
         checkpoint(stage_index, 0, None)
@@ -334,11 +368,8 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
         writer.close()
     if test_set is None or not writer_rank:
         return results
-    final = dict(results["stages"][config.stages[-1].name])
-    final["baselines"] = baselines(train_set, test_set)
-    final["stages"] = results["stages"]
-    final["protocol"] = dict(SYNTHETIC_PROTOCOL)
+    final = held_out_results(config, results, train_set, test_set)
     with open(os.path.join(out_dir, "eval.json"), "w") as f:
         json.dump(final, f, indent=2)
-    print_results(final)
+    (print_results if config.data.source == "synthetic" else video_protocol.print_results)(final)
     return final

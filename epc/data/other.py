@@ -15,7 +15,8 @@ Example::
 import math
 import os
 import re
-from collections.abc import Iterable
+import warnings
+from collections.abc import Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -25,10 +26,11 @@ from . import io
 from .base import SnippetDataset, resize_image, scale_intrinsics_to_size, to_chw, to_map
 
 __all__ = ["DEFAULT_FOV_DEG", "intrinsics_from_fov", "Sintel", "Make3D", "FrameFolderSnippets",
-           "VideoSnippets"]
+           "VideoSnippets", "footage_snippets"]
 
 DEFAULT_FOV_DEG = 75.0
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")
 
 
 def intrinsics_from_fov(width: float, height: float, fov_deg: float = DEFAULT_FOV_DEG) -> np.ndarray:
@@ -263,3 +265,67 @@ class VideoSnippets(_FovDefault, torch.utils.data.Dataset):
         f = lambda j: to_chw(self.frames[j].astype(np.float32) / 255.0)  # noqa: E731
         return {"target": f(i + 1), "sources": torch.stack([f(i), f(i + 2)]), "K": self.K.clone(),
                 "orig_size": torch.tensor(self.orig_size, dtype=torch.int64)}
+
+
+# ---------------------------------------------------------------------------------------------
+# One's own footage: training and held-out snippets of videos or frame folders
+# ---------------------------------------------------------------------------------------------
+
+def _footage_parts(root, source):
+    """The videos (source "video") or frame folders (source "frames") under root, sorted by name."""
+    has_images = lambda d: sum(os.path.splitext(f)[1].lower() in IMAGE_EXTENSIONS for f in os.listdir(d))  # noqa: E731
+    if source == "video":
+        if not os.path.isdir(root):
+            return [root]
+        parts = sorted(os.path.join(root, f) for f in os.listdir(root)
+                       if os.path.splitext(f)[1].lower() in VIDEO_EXTENSIONS)
+        what = f"no video files ({', '.join(VIDEO_EXTENSIONS)})"
+    elif source == "frames":
+        if not os.path.isdir(root):
+            raise FileNotFoundError(f"{root}: no such directory")
+        if has_images(root):
+            return [root]
+        parts = sorted(p for p in (os.path.join(root, f) for f in os.listdir(root))
+                       if os.path.isdir(p) and has_images(p))
+        what = "no image files and no sub-folders of image files"
+    else:
+        raise ValueError(f"source must be 'video' or 'frames', got {source!r}")
+    if not parts:
+        raise FileNotFoundError(f"{root}: {what}")
+    return parts
+
+
+def footage_snippets(root: str, source: str, height: int, width: int, intrinsics: Sequence[float] | None = None,
+                     fov_deg: float | None = None, held_out_fraction: float = 0.0
+                     ) -> tuple[torch.utils.data.Dataset, torch.utils.data.Dataset | None]:
+    """(training snippets, held-out snippets or None) of one's own footage at (height, width).
+
+    root: a video file or a folder of videos (source "video"), a folder of frames or a folder of
+    frame folders (source "frames"). intrinsics: [fx, fy, cx, cy] at the stored size, else
+    ``fov_deg`` (default DEFAULT_FOV_DEG). The last ``held_out_fraction`` of each video's frames
+    (at least 3 where the fraction is > 0) make the held-out snippets; no training snippet uses
+    any of them. Frames whose aspect ratio differs from width / height are resized with a warning
+    (K is scaled per axis, so the geometry stays right, but the picture is stretched)."""
+    K = None
+    if intrinsics is not None:
+        fx, fy, cx, cy = (float(v) for v in intrinsics)
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    train, held_out = [], []
+    for part in _footage_parts(root, source):
+        ds = (VideoSnippets(part, height, width, K=K, fov_deg=fov_deg) if source == "video" else
+              FrameFolderSnippets(part, height, width, K=K, fov_deg=fov_deg))
+        orig = tuple(int(v) for v in (ds.orig_size if source == "video" else ds[0]["orig_size"]))
+        if abs(orig[1] / orig[0] - width / height) > 0.01 * width / height:
+            warnings.warn(f"{part}: frames of {orig[1]}x{orig[0]} (aspect {orig[1] / orig[0]:.3f}) are resized to "
+                          f"{width}x{height} (aspect {width / height:.3f}); set data.height / data.width to keep "
+                          "the aspect ratio", stacklevel=2)
+        frames = len(ds) + 2   # snippet i holds frames i, i + 1, i + 2
+        kept = max(3, math.ceil(frames * held_out_fraction)) if held_out_fraction > 0 else 0
+        if frames - kept < 3:
+            raise ValueError(f"{part}: {frames} frames cannot give {kept} held-out frames and 3 to train on "
+                             "(a longer video, or data.held_out_fraction = 0)")
+        train.append(torch.utils.data.Subset(ds, range(frames - kept - 2)))
+        if kept:
+            held_out.append(torch.utils.data.Subset(ds, range(frames - kept, frames - 2)))
+    concat = lambda parts: parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)  # noqa: E731
+    return concat(train), (concat(held_out) if held_out else None)
