@@ -4,11 +4,14 @@ for inference.
     config, nets = load_run("runs/default")                 # a run directory or its checkpoint.pt
     config, networks = load_networks("runs/default")        # the same, ready to run on images
     depth = networks.depth(image)                           # (B, 1, h, w), eval mode, no gradient
+    save_weights(config, nets, "weights.pt")                # the networks and configuration alone
+    config, networks = load_weights("weights.pt")           # torch.load(weights_only=True) inside
 
 Checkpoints are written atomically (a temporary file, then a rename): a killed run keeps its last
 good one. A checkpoint holds the whole configuration; :func:`load_checkpoint` refuses one whose
 network shapes or stage list differ from the run that resumes it.
 """
+import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
@@ -19,12 +22,15 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from . import config as cfg
+from .data.base import resize_image
 from .data.synthetic import SyntheticSnippets
 from .geometry import pose_vec_to_mat, resize_flow
 from .models import INPUT_MULTIPLE, DepthNet, MotionNet, OptFlowNet
 
 
 CHECKPOINT = "checkpoint.pt"
+WEIGHTS = "weights.pt"
+WEIGHTS_FORMAT = "epc-weights-1"
 
 
 def build_networks(config: cfg.TrainConfig) -> dict[str, nn.Module]:
@@ -118,6 +124,48 @@ def load_run(path: str) -> tuple[cfg.TrainConfig, dict[str, nn.Module]]:
     return config, nets
 
 
+def save_weights(config: cfg.TrainConfig, nets: "Mapping[str, nn.Module] | Networks", path: str) -> str:
+    """Writes the three networks' state dicts (plain CPU tensors) and the configuration (a JSON
+    string) to ``path`` (a directory: path/weights.pt), atomically; readable with
+    ``torch.load(path, weights_only=True)``, which runs no pickled code. Returns the file written."""
+    if os.path.isdir(path):
+        path = os.path.join(path, WEIGHTS)
+    modules = nets.nets if isinstance(nets, Networks) else nets
+    state = {"format": WEIGHTS_FORMAT, "config": json.dumps(cfg.to_dict(config)),
+             "networks": {name: {k: v.detach().cpu().contiguous() for k, v in modules[name].state_dict().items()}
+                          for name in ("depth", "motion", "flow")}}
+    save_checkpoint(path, state)
+    return path
+
+
+def load_weights(path: str, size: Sequence[int] | None = None, device: str | torch.device = "cpu"
+                 ) -> tuple[cfg.TrainConfig, "Networks"]:
+    """(config, Networks) of a file of :func:`save_weights` (or a directory holding weights.pt),
+    loaded with ``weights_only=True``; ValueError / FileNotFoundError naming the file otherwise."""
+    if os.path.isdir(path):
+        path = os.path.join(path, WEIGHTS)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file (expected the weights of python -m epc.export)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:   # a checkpoint (its random states are refused by weights_only), or no torch file
+        raise ValueError(f"{path}: cannot be read as the weights of python -m epc.export ({type(e).__name__}); "
+                         "a run's checkpoint.pt is exported with python -m epc.export RUN --out FILE") from None
+    if not isinstance(state, dict) or state.get("format") != WEIGHTS_FORMAT:
+        raise ValueError(f"{path}: not a weights file of python -m epc.export (no format {WEIGHTS_FORMAT!r})")
+    try:
+        config = cfg.from_dict(json.loads(state["config"]))
+    except (ValueError, TypeError, KeyError) as e:
+        raise ValueError(f"{path}: the configuration cannot be read ({e})") from None
+    nets = build_networks(config)
+    for name, net in nets.items():
+        try:
+            net.load_state_dict(state["networks"][name])
+        except (KeyError, RuntimeError) as error:
+            raise ValueError(f"{path}: the {name} network does not match the saved configuration ({error})") from None
+    return config, Networks(nets, size or (config.data.height, config.data.width), device)
+
+
 MIN_SIZE = 32   # as epc.config.validate: four output scales of a 7-level DispNet
 
 
@@ -173,6 +221,18 @@ class Networks:
         """(B, 2, 4, 4) float64: T_{t->t-1}, T_{t->t+1} of MotionNet on (t, t-1, t+1)."""
         vec = self.nets["motion"](torch.cat([self._x(target), self._x(prev), self._x(nxt)], 1)).float().cpu()
         return torch.stack([pose_vec_to_mat(vec[:, k]) for k in range(2)], 1).double()
+
+    @torch.no_grad()
+    def depth_of_image(self, rgb: np.ndarray) -> np.ndarray:
+        """Depth (H, W) float32 of one RGB image (H, W, 3) of any size (uint8, uint16, or float in [0, 1]):
+        resized to the network size, and the depth back to (H, W), bilinear; network scale."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"depth_of_image: expected an (H, W, 3) RGB image, got shape {rgb.shape}")
+        scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(rgb.dtype, 1.0)
+        small = resize_image(np.asarray(rgb, np.float32) / np.float32(scale), *self.size)
+        depth = self.depth(torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))))
+        return depth[0, 0].numpy() if small.shape[:2] == rgb.shape[:2] else \
+            resize_map(depth, rgb.shape[:2]).astype(np.float32)
 
     def flow_at(self, sample: Mapping[str, Any], size: Sequence[int]) -> np.ndarray:
         """Flow target -> next source of a dataset sample, (H, W, 2) numpy at ``size`` (vectors scaled)."""

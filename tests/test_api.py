@@ -13,7 +13,7 @@ import epc
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # the checkout, not an installed copy
 
 EXPORTS = ["DepthNet", "MotionNet", "OptFlowNet", "parse_motion", "ParsedMotion", "snippet_losses", "LossWeights",
-           "LossTerms", "structural_cost", "load_run", "load_networks", "Networks", "preset", "TrainConfig",
+           "LossTerms", "structural_cost", "load_run", "load_networks", "load_weights", "Networks", "preset", "TrainConfig",
            "metrics", "training", "__version__"]
 
 

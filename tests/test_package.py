@@ -45,7 +45,7 @@ def test_the_distribution_declares_its_command_lines_and_version():
     dist = distribution("epcpp")
     scripts = {ep.name: ep.value for ep in dist.entry_points if ep.group == "console_scripts"}
     assert scripts == {"epc-train": "epc.train:main", "epc-eval": "epc.eval:main", "epc-predict": "epc.predict:main",
-                       "epc-bench": "epc.bench:main"}
+                       "epc-bench": "epc.bench:main", "epc-export": "epc.export:main"}
     assert dist.version == epc.__version__
     assert "License :: OSI Approved :: MIT License" in dist.metadata.get_all("Classifier")
     assert dist.metadata["Requires-Python"] == ">=3.10"
