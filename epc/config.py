@@ -2,6 +2,7 @@
 command-line overrides (``--set section.field=value``), validated before any
 work starts. The whole configuration is saved next to every checkpoint."""
 import dataclasses
+import difflib
 import json
 import math
 import os
@@ -252,8 +253,17 @@ def apply_override(config: TrainConfig, assignment: str) -> TrainConfig:
             else:
                 target = getattr(target, part)
         else:
-            raise ValueError(f"--set: unknown key {key!r}")
+            close = _close_keys(key, list(flatten(config)))
+            hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+            raise ValueError(f"--set: unknown key {key!r}{hint}")
     return config
+
+
+def _close_keys(key, keys):
+    """The keys nearest to a mistyped one: similarity >= 0.75, within 0.05 of the best (so 'data.heigth'
+    names data.height, not data.width too)."""
+    scored = sorted(((difflib.SequenceMatcher(None, key, k).ratio(), k) for k in keys), reverse=True)
+    return [k for r, k in scored[:3] if r >= 0.75 and r >= scored[0][0] - 0.05]
 
 
 def _list_index(items, part, key):

@@ -71,23 +71,40 @@ def save_checkpoint(path: str, state: Mapping[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or resumed; the message names the file, on one line."""
+
+
+def _unreadable(path, error):
+    """Why torch.load failed, in a few words rather than torch's internal text."""
+    if os.path.getsize(path) == 0:
+        return "the file is empty"
+    if isinstance(error, (EOFError, OSError)) or (isinstance(error, RuntimeError) and "zip archive" in str(error)):
+        return "it is truncated or corrupt: its data ends early or its zip index is missing"
+    if type(error).__name__ == "UnpicklingError":
+        return "it was not written by torch.save, or is corrupt"
+    first = str(error).splitlines()[0].split(". ")[0] if str(error) else ""
+    return f"{type(error).__name__}: {first}"
+
+
 def read_checkpoint(path: str) -> tuple[dict[str, Any], cfg.TrainConfig]:
-    """(state saved by save_checkpoint, its TrainConfig); ValueError naming the file when it is
-    not one (truncated, corrupt, some other file, a configuration this version cannot read)."""
+    """(state saved by save_checkpoint, its TrainConfig); CheckpointError (a ValueError) naming the
+    file when it is not one (truncated, corrupt, some other file, a configuration this version
+    cannot read)."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except FileNotFoundError:
         raise
     except Exception as e:  # pickle / zip errors of a file that is no checkpoint
-        msg = str(e).splitlines()[0] if str(e) else ""
-        raise ValueError(f"{path}: cannot be read as a checkpoint of epc.train ({type(e).__name__}: {msg})") from None
+        raise CheckpointError(f"{path}: cannot be read as a checkpoint of epc.train ({_unreadable(path, e)})") from None
     missing = [k for k in ("config", "networks") if not isinstance(state, dict) or k not in state]
     if missing:
-        raise ValueError(f"{path}: cannot be read as a checkpoint of epc.train (it holds no {' or '.join(missing)})")
+        raise CheckpointError(f"{path}: cannot be read as a checkpoint of epc.train (it holds no "
+                              f"{' or '.join(missing)})")
     try:
         return state, cfg.from_dict(state["config"])
     except (ValueError, TypeError) as e:
-        raise ValueError(f"{path}: the checkpoint's configuration cannot be read ({e})") from None
+        raise CheckpointError(f"{path}: the checkpoint's configuration cannot be read ({e})") from None
 
 
 def fixed_by_checkpoint(key: str) -> bool:
@@ -104,7 +121,7 @@ def load_checkpoint(path: str, config: cfg.TrainConfig) -> dict[str, Any]:
     state, saved = read_checkpoint(path)
     differences = cfg.differences(saved, config, fixed_by_checkpoint)
     if differences:
-        raise ValueError(f"{path}: checkpoint was written by an incompatible configuration: "
+        raise CheckpointError(f"{path}: checkpoint was written by an incompatible configuration: "
                          + "; ".join(f"{key}: checkpoint {old}, this run {new}" for key, old, new in differences))
     return state
 

@@ -21,6 +21,8 @@ import sys
 from collections.abc import Sequence
 
 from . import config as cfg
+from .data.io import DataFileError
+from .runs import CheckpointError
 from .training import NonFiniteLoss, train
 
 
@@ -46,8 +48,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError("--stereo with --preset kitti-mono would keep the mono lambdas; use --preset kitti-stereo "
                              "(the paper's stereo schedule: lambda_dvs 2.5, lambda_fc 0.02)")
         if args.resume:
+            if not os.path.isfile(os.path.join(args.resume, "config.json")):
+                raise ValueError(f"--resume {args.resume}: no config.json (expected a run directory of epc.train)")
             config = cfg.load(os.path.join(args.resume, "config.json"))
         else:
+            if args.config and not os.path.isfile(args.config):
+                raise ValueError(f"--config {args.config}: no such file")
             config = cfg.load(args.config) if args.config else cfg.preset(args.preset)
             if args.stereo:
                 config.data.stereo = True
@@ -67,7 +73,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out_dir = args.resume or args.out or os.path.join("runs", args.preset)
     try:
         train(config, out_dir, resume=bool(args.resume), progress=not args.no_progress)
-    except NonFiniteLoss as error:
+    # Refused before any work: an unusable checkpoint, a missing or unusable data file (each names its file).
+    except (NonFiniteLoss, CheckpointError, DataFileError, FileNotFoundError) as error:
         print(f"epc.train: {error}", file=sys.stderr)
         return 2
     return 0

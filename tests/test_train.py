@@ -1,6 +1,7 @@
 """The training job on a tiny configuration: every stage runs, losses are finite and fall,
 a run killed with SIGKILL resumes to the same weights, checkpoints are atomic, bad
 configurations and non-finite losses stop with clear messages, and DDP runs on 2 processes."""
+import io
 import json
 import os
 import re
@@ -379,3 +380,30 @@ def _initial_parameters():
     c = tiny_config()
     torch.manual_seed(c.seed)
     return {f"{n}.{k}": v for n, net in train_module.build_networks(c).items() for k, v in net.state_dict().items()}
+
+
+def test_cli_names_a_truncated_checkpoint_a_missing_config_and_a_close_key(tmp_path):
+    # A run whose checkpoint was cut short (a copy interrupted): one line naming the file, none of torch's text.
+    run = tmp_path / "run"
+    run.mkdir()
+    write_config(run / "config.json", tiny_config(steps=1))
+    buffer = io.BytesIO()
+    torch.save({"config": {}, "networks": {"w": torch.ones(1000)}}, buffer)
+    (run / "checkpoint.pt").write_bytes(buffer.getvalue()[: len(buffer.getvalue()) // 2])
+    proc = _run_cli(["--resume", str(run)])
+    err = proc.communicate(timeout=120)[0].decode()
+    assert proc.returncode == 2 and "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and f"{run / 'checkpoint.pt'}: cannot be read as a checkpoint" in lines[0]
+    assert "truncated" in lines[0] and "miniz" not in lines[0], lines[0]
+    # A missing --config file, and an unknown --set key with the close ones named.
+    proc = _run_cli(["--config", str(tmp_path / "run.yaml"), "--out", str(tmp_path / "x")])
+    err = proc.communicate(timeout=120)[0].decode()
+    assert proc.returncode == 2 and f"--config {tmp_path / 'run.yaml'}: no such file" in err, err
+    with pytest.raises(ValueError, match=r"unknown key 'data.heigth'; did you mean 'data.height'\?"):
+        cfg.apply_override(cfg.preset("default"), "data.heigth=96")
+    with pytest.raises(ValueError, match=r"did you mean 'stages.0.lr'"):
+        cfg.apply_override(cfg.preset("default"), "stages.0.lrr=1")
+    with pytest.raises(ValueError, match=r"unknown key 'zzz'$"):
+        cfg.apply_override(cfg.preset("default"), "zzz=1")
+    assert not (tmp_path / "x").exists()

@@ -322,8 +322,8 @@ def footage_snippets(root: str, source: str, height: int, width: int, intrinsics
         frames = len(ds) + 2   # snippet i holds frames i, i + 1, i + 2
         kept = max(3, math.ceil(frames * held_out_fraction)) if held_out_fraction > 0 else 0
         if frames - kept < 3:
-            raise ValueError(f"{part}: {frames} frames cannot give {kept} held-out frames and 3 to train on "
-                             "(a longer video, or data.held_out_fraction = 0)")
+            raise io.DataFileError(part, f"{frames} frames cannot give {kept} held-out frames and 3 to train on "
+                                         "(a longer video, or data.held_out_fraction = 0)")
         train.append(torch.utils.data.Subset(ds, range(frames - kept - 2)))
         if kept:
             held_out.append(torch.utils.data.Subset(ds, range(frames - kept, frames - 2)))
