@@ -239,17 +239,32 @@ class Networks:
         vec = self.nets["motion"](torch.cat([self._x(target), self._x(prev), self._x(nxt)], 1)).float().cpu()
         return torch.stack([pose_vec_to_mat(vec[:, k]) for k in range(2)], 1).double()
 
+    def _image(self, rgb, name):
+        """An (H, W, 3) RGB image (uint8, uint16, or float in [0, 1]) as a (3, h, w) tensor at the network size."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"{name}: expected an (H, W, 3) RGB image, got shape {rgb.shape}")
+        scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(rgb.dtype, 1.0)
+        small = resize_image(np.asarray(rgb, np.float32) / np.float32(scale), *self.size)
+        return torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1)))
+
     @torch.no_grad()
     def depth_of_image(self, rgb: np.ndarray) -> np.ndarray:
         """Depth (H, W) float32 of one RGB image (H, W, 3) of any size (uint8, uint16, or float in [0, 1]):
         resized to the network size, and the depth back to (H, W), bilinear; network scale."""
-        if rgb.ndim != 3 or rgb.shape[2] != 3:
-            raise ValueError(f"depth_of_image: expected an (H, W, 3) RGB image, got shape {rgb.shape}")
-        scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(rgb.dtype, 1.0)
-        small = resize_image(np.asarray(rgb, np.float32) / np.float32(scale), *self.size)
-        depth = self.depth(torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))))
-        return depth[0, 0].numpy() if small.shape[:2] == rgb.shape[:2] else \
+        depth = self.depth(self._image(rgb, "depth_of_image"))
+        return depth[0, 0].numpy() if tuple(rgb.shape[:2]) == self.size else \
             resize_map(depth, rgb.shape[:2]).astype(np.float32)
+
+    @torch.no_grad()
+    def flow_of_images(self, rgb1: np.ndarray, rgb2: np.ndarray) -> np.ndarray:
+        """Flow 1 -> 2 (H, W, 2) float32 in pixels of two RGB images of one size (as depth_of_image):
+        computed at the network size, then resized to (H, W) with its vectors scaled."""
+        if rgb1.shape != rgb2.shape:
+            raise ValueError(f"flow_of_images: the images differ in shape, {rgb1.shape} and {rgb2.shape}")
+        forward, _ = self.flows(self._image(rgb1, "flow_of_images"), self._image(rgb2, "flow_of_images"))
+        if tuple(rgb1.shape[:2]) != self.size:
+            forward = resize_flow(forward, tuple(rgb1.shape[:2]))
+        return forward[0].permute(1, 2, 0).contiguous().numpy().astype(np.float32)
 
     def flow_at(self, sample: Mapping[str, Any], size: Sequence[int]) -> np.ndarray:
         """Flow target -> next source of a dataset sample, (H, W, 2) numpy at ``size`` (vectors scaled)."""

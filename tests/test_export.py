@@ -84,6 +84,23 @@ def test_depth_of_an_image_of_any_size(run_dir):
         nets.depth_of_image(rgb[..., 0])
 
 
+def test_flow_of_two_images_of_any_size(run_dir):
+    _, nets = load_networks(run_dir)
+    rng = np.random.default_rng(1)
+    a, b = (rng.integers(0, 256, (32, 64, 3), dtype=np.uint8) for _ in range(2))
+    tensor = lambda x: torch.from_numpy(x.transpose(2, 0, 1).astype(np.float32) / 255.0)  # noqa: E731
+    expected = nets.flows(tensor(a), tensor(b))[0][0].permute(1, 2, 0).numpy()
+    assert np.array_equal(nets.flow_of_images(a, b), expected)
+    # At twice the size: the same flow field upsampled, its vectors doubled (pixels of the larger image).
+    double = lambda x: np.repeat(np.repeat(x, 2, 0), 2, 1)  # noqa: E731
+    flow = nets.flow_of_images(double(a), double(b))
+    upsampled = torch.nn.functional.interpolate(torch.from_numpy(expected).permute(2, 0, 1)[None].double(),
+                                                size=(64, 128), mode="bilinear", align_corners=False)
+    np.testing.assert_allclose(flow, 2 * upsampled[0].permute(1, 2, 0).numpy(), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="differ in shape"):
+        nets.flow_of_images(a, double(b))
+
+
 def test_bad_inputs_are_named(run_dir, tmp_path, capsys):
     with pytest.raises(ValueError, match="checkpoint.pt: cannot be read as the weights of python -m epc.export"):
         load_weights(os.path.join(run_dir, "checkpoint.pt"))
