@@ -88,7 +88,7 @@ def hmp(depth_t, depth_s, flow_ts, flow_st, K, T, alpha_s):
     xs, ys = grid(H, W, depth_t.dtype)
     h_sf = torch.stack([xs + flow_ts[:, 0], ys + flow_ts[:, 1], torch.ones_like(flow_ts[:, 0])], 1)
     M_d = V * (D_sf * rays(K, H, W, h_sf) - TP_t)
-    S = 1 - torch.exp(-alpha_s * M_d.pow(2).sum(1, keepdim=True).sqrt())
+    S = 1 - torch.exp(-alpha_s * torch.linalg.vector_norm(M_d, dim=1, keepdim=True))
     return dict(visibility=V, moving_mask=S, background_motion=TP_t - P_t, dynamic_motion=M_d, rigid_flow=flow,
                 projected_depth=z, sampled_depth=D_sf)
 
