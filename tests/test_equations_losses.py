@@ -255,3 +255,31 @@ def test_pyramid_is_the_mean_of_each_block():
     odd = torch.rand(1, 1, 9, 13, dtype=torch.float64)
     torch.testing.assert_close(losses._pyramid(odd, 2)[1], torch.nn.functional.adaptive_avg_pool2d(odd, (4, 6)),
                                rtol=0, atol=1e-15)
+
+
+def test_depth_view_synthesis_samples_the_source_with_zero_padding():
+    # The rigid matches of the last two columns leave the source; there V = 0 (the backward flow
+    # carries nothing onto them), so they are masked either way, but their synthesised values
+    # reach the 3x3 SSIM windows of the visible column next to them: zero padding, not border.
+    g = torch.Generator().manual_seed(7)
+    h, w = 16, 24
+    target, source = torch.rand(2, 1, 3, h, w, generator=g, dtype=torch.float64)
+    K = camera(1, h, w, torch.float64)
+    T = torch.eye(4, dtype=torch.float64)[None].clone()
+    T[0, :3, 3] = torch.tensor([0.5, 0.01, 0.1], dtype=torch.float64)
+    disp_t = [torch.full((1, 1, h, w), 0.25, dtype=torch.float64)]
+    disp_s = [[0.2 + 0.1 * torch.rand(1, 1, h, w, generator=g, dtype=torch.float64)]]
+    flow_ts = [[torch.rand(1, 2, h, w, generator=g, dtype=torch.float64) - 0.5]]
+    flow_st = [[torch.zeros(1, 2, h, w, dtype=torch.float64)]]
+    flow_st[0][0][:, 0] = -2.0
+    weights = LossWeights.from_vector([1, 0, 0, 0, 0, 0, 0], cvs=0, cs=0, lr=0)
+    _, terms = snippet_losses(target, [source], disp_t, disp_s, flow_ts, flow_st, [T], K, weights, alpha_s=ALPHA_S)
+    p = eq.hmp(1 / disp_t[0], 1 / disp_s[0][0], flow_ts[0][0], flow_st[0][0], K, T, ALPHA_S)
+    outside = eq.inside(p["rigid_flow"]) == 0
+    assert outside[..., -2:].all() and not outside[..., :-2].any()
+    assert torch.all(p["visibility"][outside] == 0) and torch.all(p["visibility"][..., :-2] == 1)
+    mask = p["visibility"] * (1 - p["moving_mask"])
+    values = {pad: eq.masked_mean(eq.cost(target, eq.sample(source, p["rigid_flow"], pad)), mask)
+              for pad in ("zeros", "border")}
+    assert abs(float(values["zeros"] - values["border"])) > 1e-4
+    torch.testing.assert_close(terms.dvs, values["zeros"], **TOL)

@@ -68,14 +68,17 @@ def test_motionnet_output_is_a_hundredth_of_its_head_per_source():
 
 
 def test_flow_outputs_are_in_pixels_of_each_scale():
-    # Only the coarsest decoder predicts, a constant c in level-6 pixels (1/64 of the image): every
-    # output is the same motion, 64 c full-resolution pixels, that is 64 c / 2^s pixels at scale s.
+    # The coarsest decoder predicts a constant c in level-6 pixels (1/64 of the image) and the
+    # context network adds d in level-2 pixels (1/4): the outputs at scales 1-3 (levels 3-5) are
+    # the motion 64 c full-resolution pixels, 64 c / 2^s pixels at scale s; scale 0 (level 2) adds 4 d.
     torch.manual_seed(0)
     net = OptFlowNet(width=1 / 8)
-    c = torch.tensor([0.25, -0.125])
+    c, d = torch.tensor([0.25, -0.125]), torch.tensor([-0.5, 0.75])
     with torch.no_grad():
         net.decoders[0].flow.bias.copy_(c)
+        net.context[-1].bias.copy_(d)
     flows = net(torch.rand(1, 3, 64, 128), torch.rand(1, 3, 64, 128))
     for s, f in enumerate(flows):
         assert f.shape == (1, 2, 64 >> s, 128 >> s)
-        torch.testing.assert_close(f, (64 / 2 ** s * c).view(1, 2, 1, 1).expand_as(f), rtol=1e-6, atol=1e-6)
+        expected = 64 / 2 ** s * c + (4 * d if s == 0 else 0)
+        torch.testing.assert_close(f, expected.view(1, 2, 1, 1).expand_as(f), rtol=1e-6, atol=1e-6)
