@@ -115,7 +115,7 @@ def test_make_optimizer_is_adam_over_exactly_the_trained_networks():
         assert trainable == (["depth", "motion"] if stage.train == "depth_motion" else ["flow"])
 
 
-@pytest.mark.parametrize("index", [0, 2, 3])
+@pytest.mark.parametrize("index", [2, 3])   # the rounds: every network and term runs
 def test_a_step_changes_the_trained_networks_by_adams_first_step_and_nothing_else(index, tiny_batch):
     c = _tiny()
     torch.manual_seed(0)
