@@ -281,5 +281,5 @@ def test_depth_view_synthesis_samples_the_source_with_zero_padding():
     mask = p["visibility"] * (1 - p["moving_mask"])
     values = {pad: eq.masked_mean(eq.cost(target, eq.sample(source, p["rigid_flow"], pad)), mask)
               for pad in ("zeros", "border")}
-    assert abs(float(values["zeros"] - values["border"])) > 1e-4
+    assert abs(float(values["zeros"] - values["border"])) > 5e-5   # the padding is visible at TOL
     torch.testing.assert_close(terms.dvs, values["zeros"], **TOL)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from epc import config as cfg
-from epc import train as train_module
+from epc import training as train_module
 from epc.losses import LossWeights
 
 NAMES = ["1_depth_motion", "2_flow", "3a_depth_round1", "3b_flow_round1", "3a_depth_round2", "3b_flow_round2"]
