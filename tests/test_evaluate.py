@@ -306,6 +306,19 @@ def test_confusion_matrix_by_hand():
         ev.ConfusionMatrix(2).add(np.full((2, 2), 2), np.zeros((2, 2)))
 
 
+def test_per_class_iou_by_hand():
+    # rows = gt: static [TN=5, FP=2], moving [FN=1, TP=3]: unequal classes, 7 static and 4 moving pixels.
+    gt = np.array([0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1])
+    pred = np.array([0, 0, 0, 0, 0, 1, 1, 0, 1, 1, 1])
+    s = ev.ConfusionMatrix(2).add(gt, pred).scores()
+    assert s["iou_0"] == 5 / (7 + 6 - 5) == 0.625          # diag / (row + col - diag)
+    assert s["iou_1"] == 3 / (4 + 5 - 3) == 0.5
+    assert s["miou"] == pytest.approx(0.5625) and s["pixel_acc"] == pytest.approx(8 / 11)
+    # Three classes, class 2 absent from GT and prediction: its IoU is NaN and stays out of the mean.
+    s3 = ev.ConfusionMatrix(3).add(gt, pred).scores()
+    assert (s3["iou_0"], s3["iou_1"]) == (0.625, 0.5) and np.isnan(s3["iou_2"]) and s3["miou"] == pytest.approx(0.5625)
+
+
 # ------------------------------------------------------------------------------------------------
 # Reference values on real files (docs/evaluation.md, data PROVENANCE.txt).
 # ------------------------------------------------------------------------------------------------

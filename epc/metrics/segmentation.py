@@ -12,8 +12,9 @@ class ConfusionMatrix:
     """Confusion matrix accumulated over images; rows = GT class, columns = predicted class.
 
     Scores (docs/evaluation.md): pixel_acc = trace / total; mean_acc = mean over classes of diag / row sum;
-    IoU = diag / (row + col - diag); miou = mean IoU; fwiou = sum(row frequency * IoU). Classes
-    absent from both GT and prediction are left out of the means.
+    IoU = diag / (row + col - diag); miou = mean IoU; fwiou = sum(row frequency * IoU); iou_<c> = the
+    IoU of class c alone (NaN for a class absent from both GT and prediction). Classes absent from
+    both are left out of the means.
     """
 
     def __init__(self, num_classes: int = 2) -> None:
@@ -49,13 +50,15 @@ class ConfusionMatrix:
                 "mean_acc": float(np.mean(acc[rows > 0])),
                 "miou": float(np.mean(iou[present])),
                 "fwiou": float(np.sum(freq[rows > 0] * iou[rows > 0])),
+                **{f"iou_{c}": float(iou[c]) for c in range(self.num_classes)},
                 "n": float(total)}
 
 
 def segmentation_scores(gt_mask: ArrayLike, pred_mask: ArrayLike) -> dict[str, float]:
     """Two-class scores of one image: gt_mask, pred_mask (H, W) bool or {0, 1} (obj_map > 0 = moving).
 
-    Returns pixel_acc, mean_acc, miou, fwiou, n (ConfusionMatrix; pool images with it instead).
+    Returns pixel_acc, mean_acc, miou, fwiou, iou_0 (static), iou_1 (moving), n (ConfusionMatrix;
+    pool images with it instead).
     """
     g, p = _np(gt_mask) > 0, _np(pred_mask) > 0
     return ConfusionMatrix(2).add(g, p).scores()

@@ -75,8 +75,15 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
         "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
         "flow": flows.result(),
         "odometry": _odometry(dataset, step_poses),
-        "segmentation": _pick(confusion.scores(), ("pixel_acc", "mean_acc", "miou", "fwiou")),
+        "segmentation": _segmentation(confusion),
     }
+
+
+def _segmentation(confusion):
+    """The pooled scores, with each class's IoU named (class 0 = static, 1 = moving)."""
+    scores = confusion.scores()
+    return {**_pick(scores, ("pixel_acc", "mean_acc", "miou", "fwiou")), "iou_static": float(scores["iou_0"]),
+            "iou_moving": float(scores["iou_1"])}
 
 
 def _metric_pose(T, scale):
@@ -156,7 +163,7 @@ def baselines(train_dataset: SyntheticSnippets, test_dataset: SyntheticSnippets)
         "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
         "flow": flows.result(),
         "odometry": _pooled_ate(test_dataset, identity),
-        "segmentation": _pick(confusion.scores(), ("pixel_acc", "mean_acc", "miou", "fwiou")),
+        "segmentation": _segmentation(confusion),
     }
 
 
@@ -166,7 +173,8 @@ def print_results(result: dict[str, Any]) -> None:
     rows = [("depth", "abs_rel"), ("depth", "sq_rel"), ("depth", "rmse"), ("depth", "rmse_log"), ("depth", "a1"),
             ("depth", "a2"), ("depth", "a3"), ("flow", "epe_all"), ("flow", "epe_noc"), ("flow", "epe_occ"),
             ("odometry", "ate_mean"), ("odometry", "ate_std"), ("segmentation", "pixel_acc"),
-            ("segmentation", "mean_acc"), ("segmentation", "miou"), ("segmentation", "fwiou")]
+            ("segmentation", "mean_acc"), ("segmentation", "miou"), ("segmentation", "fwiou"),
+            ("segmentation", "iou_static"), ("segmentation", "iou_moving")]
     stages = list(result["stages"])
     shown = [s for s in stages if s.startswith("2_") or s.startswith("3b_")]
     header = f"{'task':<13}{'metric':<10}{'EPC++':>9}{'baseline':>10}" + "".join(f"{s[:14]:>16}" for s in shown)
@@ -174,5 +182,11 @@ def print_results(result: dict[str, Any]) -> None:
     print(header)
     print("-" * len(header))
     for task, metric in rows:
-        cells = "".join(f"{result['stages'][s][task][metric]:>16.4f}" for s in shown)
-        print(f"{task:<13}{metric:<10}{result[task][metric]:>9.4f}{result['baselines'][task][metric]:>10.4f}{cells}")
+        cells = "".join(f"{_cell(result['stages'][s], task, metric):>16.4f}" for s in shown)
+        print(f"{task:<13}{metric:<10}{_cell(result, task, metric):>9.4f}"
+              f"{_cell(result['baselines'], task, metric):>10.4f}{cells}")
+
+
+def _cell(result, task, metric):
+    # NaN where an evaluation kept in an older checkpoint lacks a metric (the per-class IoUs).
+    return result[task].get(metric, math.nan)
