@@ -88,6 +88,9 @@ class TrainConfig:
     log_every: int = 10
     image_every: int = 200
     eval_batches: Optional[int] = None  # limit held-out evaluation batches (None: all)
+    # Held-out evaluation every curve_every steps inside the flow stages too (besides every stage end), for
+    # the learning curves (eval.json "curve", curves.png, TensorBoard heldout/*); None: stage ends only.
+    curve_every: Optional[int] = 50
     stereo_weights: List[float] = field(default_factory=lambda: [4.0, 10.0, 1.0])  # cvs, cs, left-right
 
 
@@ -345,7 +348,7 @@ def validate(config: TrainConfig) -> TrainConfig:
     if len(config.stereo_weights) != 3 or not all(math.isfinite(v) and v >= 0 for v in config.stereo_weights):
         raise ValueError(f"config: stereo_weights must be 3 finite numbers >= 0 [cvs, cs, left-right], "
                          f"got {config.stereo_weights}")
-    for name in ("checkpoint_every", "log_every", "image_every", "threads", "eval_batches"):
+    for name in ("checkpoint_every", "log_every", "image_every", "threads", "eval_batches", "curve_every"):
         value = getattr(config, name)
         if value is not None and value < 1:
             raise ValueError(f"config: {name} must be >= 1, got {value}")

@@ -4,7 +4,9 @@ stages (checkpoints, exact resume, TensorBoard, held-out evaluation at every sta
 ``train(config, out_dir)`` runs every stage of a configuration (epc.config) and returns the
 evaluation dict; ``python -m epc.train`` is its command line. The run directory receives
 config.json, checkpoint.pt (atomic, epc.runs), TensorBoard events (every loss term, the learning
-rate, pictures of the input, depth, flow, V and S) and, on the synthetic world, eval.json.
+rate, pictures of the input, depth, flow, V and S) and, on the synthetic world, eval.json and the
+learning curves: held-out metrics at every stage end and every curve_every steps of the flow
+stages (eval.json "curve", TensorBoard heldout/<task>/<metric>, curves.png).
 """
 import json
 import os
@@ -239,6 +241,51 @@ def log_pictures(writer: "SummaryWriter", nets: Nets, batch: Batch, global_step:
     writer.add_image("moving_mask", parsed.moving_mask[0].clamp(0, 1), global_step)
 
 
+CURVES_PNG = "curves.png"
+
+
+def curve_due(stage: cfg.StageConfig, step: int, config: cfg.TrainConfig) -> bool:
+    """Whether the step just finished (1-based) of a stage takes a learning-curve point inside the
+    stage: every curve_every steps of the flow stages (the stage end has its own evaluation)."""
+    every = config.curve_every
+    return every is not None and stage.train == "flow" and step % every == 0 and step < stage.steps
+
+
+def stage_ends(config: cfg.TrainConfig) -> list[tuple[int, str]]:
+    """(global step at which each stage ends, its name)."""
+    ends, total = [], 0
+    for stage in config.stages:
+        total += stage.steps
+        ends.append((total, stage.name))
+    return ends
+
+
+def add_curve_point(results: dict[str, Any], writer: "SummaryWriter | None", stage: cfg.StageConfig, global_step: int,
+                    metrics: Mapping[str, Mapping[str, float]]) -> None:
+    """Keeps a held-out evaluation in results["curve"] (saved in the checkpoint, so a resumed run
+    keeps the earlier points) and logs it as heldout/<task>/<metric>."""
+    results.setdefault("curve", []).append({"stage": stage.name, "step": global_step, "metrics": metrics})
+    if writer is not None:
+        for task, values in metrics.items():
+            for name, value in values.items():
+                writer.add_scalar(f"heldout/{task}/{name}", value, global_step)
+
+
+def write_curves(path: str, curve: Sequence[Mapping[str, Any]], base: Mapping[str, Mapping[str, float]] | None,
+                 config: cfg.TrainConfig) -> None:
+    """curves.png, replaced atomically (a run killed while it is written keeps the previous one)."""
+    import cv2
+    from .visualize import plot_curves
+
+    ok, png = cv2.imencode(".png", plot_curves(curve, base, stage_ends(config))[..., ::-1])   # cv2 writes BGR
+    if not ok:
+        raise RuntimeError(f"could not encode {path}")
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(png.tobytes())
+    os.replace(tmp, path)
+
+
 def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Runs every stage of the configuration, resuming from out_dir/checkpoint.pt if asked.
     Returns the evaluation dict (also written to out_dir/eval.json on rank 0)."""
@@ -262,11 +309,12 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
     os.makedirs(out_dir, exist_ok=True)
     nets = build_networks(config)
     train_set, test_set = build_datasets(config)
-    stage_index, step, results, optimizer_state = 0, 0, {"stages": {}}, None
+    stage_index, step, results, optimizer_state = 0, 0, {"stages": {}, "curve": []}, None
     if state is not None:
         for name, net in nets.items():
             net.load_state_dict(state["networks"][name])
         stage_index, step, results = state["stage_index"], state["step"], state["results"]
+        results.setdefault("curve", [])   # a checkpoint of a version without learning curves
         optimizer_state = state["optimizer"]
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
@@ -283,6 +331,13 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
             })
         if distributed:
             dist.barrier()
+
+    curves = test_set is not None and writer_rank
+    base = None   # the baselines, computed once at the first stage end that draws them
+
+    def heldout():
+        return evaluate_networks(Networks(nets, (config.data.height, config.data.width)), test_set,
+                                 config.data.batch_size, config.eval_batches)
 
     global_offset = sum(s.steps for s in config.stages[:stage_index])
     while stage_index < len(config.stages):
@@ -321,12 +376,19 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
                 writer.add_scalar("lr", stage.lr, g)
             if writer is not None and step % config.image_every == 0:
                 log_pictures(writer, nets, batch, g)
+            if curves and curve_due(stage, step, config):
+                add_curve_point(results, writer, stage, g, heldout())
+                stage_networks(nets, stage)   # the evaluation put every network in eval mode
             if step % config.checkpoint_every == 0 and step < stage.steps:
                 checkpoint(stage_index, step, optimizer)
         bar.close()
         if test_set is not None and writer_rank:
             results["stages"][stage.name] = evaluate_networks(Networks(nets, (config.data.height, config.data.width)),
                                                               test_set, config.data.batch_size, config.eval_batches)
+        if curves:
+            add_curve_point(results, writer, stage, global_offset + stage.steps, results["stages"][stage.name])
+            base = base or baselines(train_set, test_set)
+            write_curves(os.path.join(out_dir, CURVES_PNG), results["curve"], base, config)
         global_offset += stage.steps
         stage_index, step = stage_index + 1, 0
         checkpoint(stage_index, 0, None)
@@ -335,8 +397,9 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
     if test_set is None or not writer_rank:
         return results
     final = dict(results["stages"][config.stages[-1].name])
-    final["baselines"] = baselines(train_set, test_set)
+    final["baselines"] = base or baselines(train_set, test_set)
     final["stages"] = results["stages"]
+    final["curve"] = results["curve"]
     final["protocol"] = dict(SYNTHETIC_PROTOCOL)
     with open(os.path.join(out_dir, "eval.json"), "w") as f:
         json.dump(final, f, indent=2)
