@@ -119,18 +119,18 @@ def test_a_resumed_run_keeps_its_curve(monkeypatch, tmp_path):
             assert b["metrics"][task] == pytest.approx(a["metrics"][task], rel=1e-5, abs=1e-7)
 
 
-def test_curve_every_is_validated_and_the_default_run_gets_a_dozen_flow_points():
+def test_curve_every_is_validated_and_the_default_run_gets_eight_flow_points():
     with pytest.raises(ValueError, match=re.escape("curve_every must be >= 1, got 0")):
         cfg.validate(cfg.apply_override(cfg.preset("default"), "curve_every=0"))
     assert cfg.validate(cfg.apply_override(cfg.preset("default"), "curve_every=null")).curve_every is None
-    # 2_flow: 400 steps, points at 50, ..., 350; each 3b round: 70 steps, a point at 50; plus the
-    # three flow stages' ends.
+    # curve_every 70: 2_flow (400 steps) at 70, 140, 210, 280, 350; the 3b rounds (70 steps) only at
+    # their ends; with the three flow stages' ends, 8 points in the flow stages.
     c = cfg.preset("default")
     inside = [(s.name, k) for s in c.stages for k in range(1, s.steps + 1) if train_module.curve_due(s, k, c)]
-    assert inside == [("2_flow", k) for k in range(50, 400, 50)] + [("3b_flow_round1", 50), ("3b_flow_round2", 50)]
-    assert len(inside) + sum(s.train == "flow" for s in c.stages) == 12
-    assert not any(train_module.curve_due(s, k, cfg.apply_override(cfg.preset("default"), "curve_every=null"))
-                   for s in c.stages for k in range(1, s.steps + 1))
+    assert inside == [("2_flow", 70), ("2_flow", 140), ("2_flow", 210), ("2_flow", 280), ("2_flow", 350)]
+    assert len(inside) + sum(s.train == "flow" for s in c.stages) == 8
+    off = cfg.apply_override(cfg.preset("default"), "curve_every=null")
+    assert not any(train_module.curve_due(s, k, off) for s in off.stages for k in range(1, s.steps + 1))
 
 
 def _colour_rows(image, colour, min_count):
