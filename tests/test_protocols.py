@@ -699,3 +699,156 @@ def test_synthetic_median_scale_mask():
     assert synthetic_eval._median_scale(pred, gt) == 4.0         # median(2, 4, 30) / median(1, 1, 3)
     assert synthetic_eval._median_scale(pred, row(0, 0, 0, 0, 0, 0)) == 1.0
     assert synthetic_eval.DEPTH_CAP == 80.0
+
+
+class _OracleNets:
+    """Stands in for epc.inference.Networks on _oracle_dataset: reads the frame index from the image.
+
+    depth: half the GT (median scaling must find 2), except pixel (0, 0), outside the Garg crop, at the
+    GT itself (2x too far after scaling); flow: the GT plus (1, 0) px on occluded pixels; poses: the GT
+    frame-to-frame motion with translations halved (the 5-frame ATE fits the scale)."""
+
+    def __init__(self, seq):
+        self.seq = seq
+
+    def _frames(self, x):
+        return [int(round(float(v) * 100)) for v in x[:, 0, 0, 0]]
+
+    def depth(self, x):
+        d = torch.stack([self.seq["depth"][i] * 0.5 for i in self._frames(x)])
+        d[:, 0, 0, 0] *= 2
+        return d
+
+    def flows(self, a, b):
+        fw = torch.stack([self.seq["flow"][i] + self.seq["occ"][i] * torch.tensor([1.0, 0.0])[:, None, None]
+                          for i in self._frames(a)])
+        return fw, torch.zeros_like(fw)
+
+    def poses(self, target, prev, nxt):
+        P = self.seq["poses"]
+        out = []
+        for i in self._frames(target):
+            pair = [torch.linalg.inv(P[j]) @ P[i] for j in (i - 1, i + 1)]   # T_{i -> j}
+            for T in pair:
+                T[:3, 3] *= 0.5
+            out.append(torch.stack(pair))
+        return torch.stack(out)
+
+
+def _oracle_dataset(n=7, H=8, W=12):
+    P = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    for k in range(n):
+        a = 0.15 * k
+        P[k, :3, :3] = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+        P[k, :3, 3] = torch.tensor([0.3 * k * k, 0.1 * k, 1.2 * k])
+    depth = torch.stack([torch.full((1, H, W), 10.0 + k) for k in range(n)])
+    depth[:, 0, H - 1, W - 1] = 100.0                    # beyond 80 m: not counted
+    occ = torch.zeros(n, 1, H, W)
+    occ[:, 0, :, 0] = 1.0                                # column 0 occluded
+    flow = torch.stack([torch.stack([torch.full((H, W), float(k)), torch.full((H, W), -1.0)]) for k in range(n)])
+    seq = {"poses": P, "depth": depth, "occ": occ, "flow": flow}
+    K = torch.tensor([[10.0, 0, W / 2], [0, 10.0, H / 2], [0, 0, 1.0]])
+    img = [torch.full((3, H, W), k / 100) for k in range(n)]
+    items = [{"target": img[i], "sources": torch.stack([img[i - 1], img[i + 1]]), "K": K, "depth_gt": depth[i],
+              "flow_gt": flow[i], "occlusion_gt": occ[i], "moving_gt": torch.zeros(1, H, W),
+              "poses": P[i - 1:i + 2], "sequence": torch.tensor(0), "frame": torch.tensor(i)} for i in range(1, n - 1)]
+    return _OracleNets(seq), _Data(items, [{"poses": P}])
+
+
+def test_synthetic_evaluate_networks_protocol():
+    nets, data = _oracle_dataset()
+    r = synthetic_eval.evaluate_networks(nets, data, batch_size=2)
+    # Depth: median scaling (x2), no Garg crop, 95 counted pixels; pixel (0, 0) is off by gt (= 10 + i).
+    d = r["depth"]
+    assert d["abs_rel"] == pytest.approx(1 / 95, rel=1e-6)
+    assert d["sq_rel"] == pytest.approx(13 / 95, rel=1e-6)             # mean over i = 1..5 of (10 + i) / 95
+    assert d["rmse"] == pytest.approx(13 / math.sqrt(95), rel=1e-6)
+    assert d["a1"] == pytest.approx(94 / 95, rel=1e-6)
+    # Flow: error 1 px on the 8 occluded pixels of 96, pooled over the 5 images.
+    assert r["flow"] == pytest.approx({"epe_all": 1 / 12, "epe_noc": 0.0, "epe_occ": 1.0}, abs=1e-6)
+    # Odometry: chained T_{i -> i+1}^-1 rebuild the (rotating) trajectory up to scale: ATE 0.
+    assert r["odometry"]["ate_mean"] == pytest.approx(0, abs=1e-6)
+    assert set(r["segmentation"]) == {"pixel_acc", "mean_acc", "miou", "fwiou"}
+
+
+def test_ate_5frame_first_position_offset_not_removed():
+    # SfMLearner aligns the first positions only; the scale is then fitted about the origin.
+    gt = np.array([[1.0, 0.0, k] for k in range(5)])
+    pred = np.array([[0.0, 0.0, 2.0 * k] for k in range(5)])
+    # p = (1, 0, 2k); s = (5 + 60) / (5 + 120) = 0.52; residuals (-0.48, 0, 0.04 k): 5 * 0.2304 + 0.0016 * 30.
+    assert ev.ate_5frame(gt, pred)["ate"] == pytest.approx(math.sqrt(1.2) / 5, rel=1e-12)
+
+
+def test_umeyama_scale_with_reflection_sign():
+    # y mirrors x in its first axis (non-planar points): cov = diag(-1/3, 4/3, 3), sigma_x = 14/3; the best
+    # rotation is I with the sign flip on the smallest singular value: c = (3 + 4/3 - 1/3) / (14/3) = 6/7.
+    x = np.array([[1.0, 0, 0], [-1, 0, 0], [0, 2, 0], [0, -2, 0], [0, 0, 3], [0, 0, -3]]).T
+    y = x * np.array([[-1.0], [1.0], [1.0]])
+    R, t, c = ev.umeyama_alignment(x, y, with_scale=True)
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-12)
+    assert c == pytest.approx(6 / 7, rel=1e-12) and np.allclose(t, 0)
+
+
+def test_cli_sintel_pools_pixels_over_frames(tmp_path):
+    gt = tmp_path / "gt"
+    (gt / "flow" / "s").mkdir(parents=True)
+    (gt / "occlusions" / "s").mkdir(parents=True)
+    (tmp_path / "pred" / "s").mkdir(parents=True)
+    # Frame a: |gt| = 5, 1, 10 with pixel 1 occluded; frame b: |gt| = 2 everywhere, nothing occluded.
+    frames = {"a": ([[3.0, 4.0], [0.0, 1.0], [6.0, 8.0]], [0, 255, 0]), "b": ([[2.0, 0.0]] * 3, [0, 0, 0])}
+    for name, (flow, occ) in frames.items():
+        io.write_flo(str(gt / "flow" / "s" / f"{name}.flo"), np.array([flow], np.float32))
+        assert cv2.imwrite(str(gt / "occlusions" / "s" / f"{name}.png"), np.array([occ], np.uint8))
+        np.save(tmp_path / "pred" / "s" / f"{name}.npy", np.zeros((1, 3, 2), np.float32))
+    out = tmp_path / "r.json"
+    assert cli.main(["flow", "--benchmark", "sintel", "--gt", str(gt), "--pred", str(tmp_path / "pred"),
+                     "--out", str(out)]) == 0
+    m = json.loads(out.read_text())["metrics"]
+    # Mean over every pixel of every frame (per-frame averaging would give (7.5 + 2) / 2 for noc).
+    assert m["epe_all"] == pytest.approx((5 + 1 + 10 + 6) / 6, rel=1e-6)
+    assert m["epe_noc"] == pytest.approx((5 + 10 + 6) / 5, rel=1e-6)
+    assert m["epe_occ"] == pytest.approx(1.0, rel=1e-6)
+
+
+def test_cli_sceneflow_invalid_estimates_read_as_minus_one(tmp_path):
+    for folder in ("disp_occ_0", "disp_occ_1", "flow_occ"):
+        (tmp_path / "gt" / folder).mkdir(parents=True)
+    for folder in ("disp_0", "disp_1", "flow"):
+        (tmp_path / "est" / folder).mkdir(parents=True)
+    name = "000000_10.png"
+    gt_disp = (np.array([[2.5, 2.5, 40.0]]) * 256).astype(np.uint16)   # value / 256 px
+    for folder in ("disp_occ_0", "disp_occ_1"):
+        assert cv2.imwrite(str(tmp_path / "gt" / folder / name), gt_disp)
+    # Estimate: pixel 0 invalid (0 in the PNG), pixel 1 exact, pixel 2 off by 4 px (> 3 and > 5 % of 40): outlier.
+    est = (np.array([[0.0, 2.5, 44.0]]) * 256).astype(np.uint16)
+    for folder in ("disp_0", "disp_1"):
+        assert cv2.imwrite(str(tmp_path / "est" / folder / name), est)
+    flow = np.zeros((1, 3, 3), np.uint16)
+    flow[..., 0], flow[..., 1:] = 1, 2 ** 15              # valid, zero flow
+    assert cv2.imwrite(str(tmp_path / "gt" / "flow_occ" / name), flow)
+    assert cv2.imwrite(str(tmp_path / "est" / "flow" / name), flow)
+    out = tmp_path / "r.json"
+    assert cli.main(["sceneflow", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "est"),
+                     "--out", str(out)]) == 0
+    m = json.loads(out.read_text())["metrics"]
+    # Invalid estimate -> -1: |-1 - 2.5| = 3.5 > 3 (as 0 it would be 2.5, an inlier).
+    assert m["d1_all"] == pytest.approx(2 / 3) and m["d2_all"] == pytest.approx(2 / 3) and m["fl_all"] == 0.0
+    assert m["sf_all"] == pytest.approx(2 / 3)
+
+
+def test_cli_odometry_indexed_estimates(tmp_path):
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "pred").mkdir()
+    n = 40
+    gt = _straight(n, 1.0)
+    gt[:, 0, 3] = 0.01 * np.arange(n) ** 2                # a curved path
+    io.write_kitti_poses(str(tmp_path / "gt" / "09.txt"), gt)
+    est = gt[2:].copy()
+    est[:, :3, 3] *= 2.0
+    np.savetxt(tmp_path / "pred" / "09.txt", np.c_[np.arange(2, n), est[:, :3].reshape(-1, 12)])
+    out = tmp_path / "o.json"
+    assert cli.main(["odometry", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"),
+                     "--out", str(out)]) == 0
+    r = json.loads(out.read_text())["per_sequence"]["09"]
+    # The snippet ATE runs on the GT frames of the estimate (2..39): 34 snippets, exact up to scale.
+    assert r["n_snippets"] == 34 and r["ate_mean"] == pytest.approx(0, abs=1e-9)
