@@ -183,6 +183,13 @@ def test_make3d_image_crop_rows():
     grid = np.full(ev.MAKE3D_GRID_SIZE, 6.0)
     e = ev.eval_depth_make3d(grid, full, pred_is_cropped=False)
     assert e["abs_rel"] == pytest.approx(0, abs=1e-12) and e["scale"] == pytest.approx(2.0)
+    # Rows 89..194 exactly (88.75 rounds up, 195.25 down): on a row ramp a crop one row off scores differently.
+    ramp = np.repeat(1.0 + np.arange(284.0)[:, None], 40, 1)
+    grid = np.repeat(np.linspace(2.0, 30.0, 55)[:, None] ** 1.5, 305, 1)
+    got = ev.eval_depth_make3d(grid, ramp, pred_is_cropped=False)
+    assert got == ev.eval_depth_make3d(grid, ramp[89:195])
+    for rows in (slice(88, 195), slice(89, 196), slice(88, 194)):
+        assert got["abs_rel"] != ev.eval_depth_make3d(grid, ramp[rows])["abs_rel"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -295,9 +302,10 @@ def test_kitti_flow_png_writer_raw_values(tmp_path):
 
 def test_kitti_disparity_png_decoding_from_raw_values(tmp_path):
     path = str(tmp_path / "d.png")
-    assert cv2.imwrite(path, np.array([[0, 256, 1000, 65535]], np.uint16))
+    assert cv2.imwrite(path, np.array([[0, 256, 1000, 65535, 1]], np.uint16))
     disp, valid = io.read_kitti_disparity_png(path)
-    assert disp.tolist() == [[0.0, 1.0, 3.90625, 65535 / 256]] and valid.tolist() == [[False, True, True, True]]
+    assert disp.tolist() == [[0.0, 1.0, 3.90625, 65535 / 256, 1 / 256]]
+    assert valid.tolist() == [[False, True, True, True, True]]           # every value > 0 is valid
     io.write_kitti_disparity_png(path, row(2.5, 1 / 1024, 0.0, 300.0))
     # round(2.5 * 256) = 640; a tiny valid disparity stays valid (1); 0 = invalid; clip at 65535.
     assert cv2.imread(path, cv2.IMREAD_UNCHANGED).tolist() == [[640, 1, 0, 65535]]
@@ -366,9 +374,10 @@ def test_sceneflow_d1_d2_fl_sf_by_hand():
 
 def test_mono_sceneflow_disparities_median_over_valid_gt():
     fb = 100.0 * 0.54
-    gt_disp = row(fb / 2, fb / 4, fb / 8, 0.0)          # GT depths 2, 4, 8 and one invalid pixel
+    gt_disp = row(fb / 2, fb / 4, fb / 12, 0.0)         # GT depths 2, 4, 12 and one invalid pixel
     d0, d1, ratio = ev.mono_sceneflow_disparities(row(1.0, 2.0, 4.0, 100.0), row(3.0, 3.0, 3.0, 3.0), gt_disp, 100.0)
-    assert ratio == 2.0                                 # median(2, 4, 8) / median(1, 2, 4); all four: 4 / 3
+    # median(2, 4, 12) / median(1, 2, 4) = 2; over all four pixels 4 / 3; of means 6 / (7 / 3) = 18 / 7
+    assert ratio == pytest.approx(2.0, rel=1e-14)
     np.testing.assert_allclose(d0, row(fb / 2, fb / 4, fb / 8, fb / 200), rtol=1e-14)
     np.testing.assert_allclose(d1, np.full((1, 4), fb / 6), rtol=1e-14)
 
@@ -586,16 +595,21 @@ def test_cli_depth_png_gt_disparity_predictions_cap(tmp_path):
     depth[1:5, 1:7] = 10.0
     depth[2, 2] = 60.0                 # counted at cap 80, left out at cap 50
     assert cv2.imwrite(str(tmp_path / "gt" / "a.png"), (depth * 256).astype(np.uint16))   # metres * 256
-    disp = np.full((6, 8), 0.1)        # inverse depth: 1 / 10 m
+    disp = np.full((6, 8), 0.05)       # inverse depth: 1 / 20 m
     np.save(tmp_path / "pred" / "a.npy", disp)
     base = ["depth", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--pred-kind", "disparity",
-            "--no-median-scaling", "--no-garg-crop", "--out"]
-    assert cli.main(base + [str(tmp_path / "a.json"), "--cap", "50"]) == 0
+            "--no-garg-crop", "--out"]
+    # Metric (no scaling), cap 50: 23 pixels of 10 m predicted at 20 m.
+    assert cli.main(base + [str(tmp_path / "a.json"), "--cap", "50", "--no-median-scaling"]) == 0
     r = json.loads((tmp_path / "a.json").read_text())
-    assert r["metrics"]["abs_rel"] == pytest.approx(0, abs=1e-12) and r["counts"]["pixels"] == 23
-    assert cli.main(base + [str(tmp_path / "b.json")]) == 0
+    assert r["metrics"]["abs_rel"] == pytest.approx(1.0, rel=1e-12) and r["counts"]["pixels"] == 23
+    assert cli.main(base + [str(tmp_path / "b.json"), "--no-median-scaling"]) == 0
     r = json.loads((tmp_path / "b.json").read_text())
-    assert r["counts"]["pixels"] == 24 and r["metrics"]["abs_rel"] == pytest.approx(50 / 60 / 24, rel=1e-9)
+    assert r["counts"]["pixels"] == 24 and r["metrics"]["abs_rel"] == pytest.approx((23 + 40 / 60) / 24, rel=1e-12)
+    # Median scaling (the default) halves it: exact at 10 m.
+    assert cli.main(base + [str(tmp_path / "c.json"), "--cap", "50"]) == 0
+    r = json.loads((tmp_path / "c.json").read_text())
+    assert r["metrics"]["abs_rel"] == pytest.approx(0, abs=1e-12) and r["metrics"]["scale"] == pytest.approx(0.5)
 
 
 def test_cli_sintel_and_middlebury_reference(tmp_path):
@@ -658,8 +672,8 @@ def _item(depth, u, v, occlusion, moving):
 
 
 def _synthetic_fixture():
-    # Training depths: valid (1e-3 < d < 80) are 3, 5, 40: median 5 (mean 16).
-    train = _Data([], [{"depth": torch.tensor([[0.0, 1e-3, 80.0, 100.0, 3.0, 5.0, 40.0]])}])
+    # Training depths: valid (1e-3 < d < 80) are 3, 5, 40: median 5 (mean 16; of every d > 0: 40).
+    train = _Data([], [{"depth": torch.tensor([[0.0, 1e-3, 80.0, 90.0, 100.0, 3.0, 5.0, 40.0]])}])
     items = [_item([0.0, 10.0, 4.0, 90.0], [3.0, 0.0, -6.0, 0.0], [4.0, 1.0, 8.0, 0.0], [0.0, 1.0, 0.6, 0.4],
                    [0.0, 1.0, 1.0, 0.0]),
              _item([20.0, 0.0, 0.0, 0.0], [2.0] * 4, [0.0] * 4, [0.0] * 4, [0.0, 0.0, 0.0, 1.0])]
@@ -852,3 +866,70 @@ def test_cli_odometry_indexed_estimates(tmp_path):
     r = json.loads(out.read_text())["per_sequence"]["09"]
     # The snippet ATE runs on the GT frames of the estimate (2..39): 34 snippets, exact up to scale.
     assert r["n_snippets"] == 34 and r["ate_mean"] == pytest.approx(0, abs=1e-9)
+
+
+def test_odometry_toolbox_re_expresses_in_the_first_estimated_frame():
+    # The estimate in another world frame (A @ P): after re-expression in its first frame it is the GT.
+    n = 30
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    for k in range(n):
+        gt[k, :3, :3] = _rz(0.05 * k)
+        gt[k, :3, 3] = (0.1 * k * k, 0.5 * k, 2.0 * k)
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = _rz(0.9), (10.0, -4.0, 3.0)
+    r = ev.odometry_toolbox_eval(gt, A[None] @ gt, align=None)
+    assert r["ate_rmse"] == pytest.approx(0, abs=1e-9) and r["rpe_trans"] == pytest.approx(0, abs=1e-9)
+    assert r["scale"] == 1.0
+
+
+class _FakeNets:
+    def __init__(self, size, depth):
+        self.size, self._depth = size, depth
+
+    def depth(self, image):
+        return torch.full((1, 1, *self.size), self._depth)
+
+
+def test_checkpoint_moving_scale_uses_the_focal_at_gt_size(monkeypatch):
+    # Network at 4 x 8 with fx = 10 there; GT at 8 x 16, so fx = 20 at the GT size. disp_occ_0 = 2 px
+    # (one invalid pixel): GT depth 20 * 0.54 / 2 = 5.4 m; the network says 2 -> scale 2.7.
+    disp = torch.full((1, 8, 16), 2.0)
+    disp[0, 0, 0] = 0.0
+    sample = {"K": torch.tensor([[10.0, 0, 4], [0, 10.0, 2], [0, 0, 1]]), "disp_gt": disp, "disp_valid": disp > 0,
+              "target": torch.zeros(3, 4, 8)}
+    nets = _FakeNets((4, 8), 2.0)
+    seen = []
+
+    class Parsed:
+        def moving(self, threshold):
+            return torch.zeros(1, 1, 4, 8)
+
+    def fake_hmp(n, s, scale=None):
+        seen.append(scale)
+        return None, None, Parsed()
+
+    monkeypatch.setattr(cli, "_kitti_flow_samples", lambda args, need_K: (nets, lambda stem: sample))
+    monkeypatch.setattr(cli, "_hmp", fake_hmp)
+    args = cli.build_parser().parse_args(["segmentation", "--gt", "unused", "--checkpoint", "unused"])
+    mask, scale = cli._ckpt_moving(args)("000000_10", (8, 16))
+    assert scale == pytest.approx(2.7, rel=1e-12) and seen == [scale]
+    assert mask.shape == (8, 16) and not mask.any()
+
+
+def test_checkpoint_sceneflow_depth_of_the_moved_point(monkeypatch):
+    # D1 uses the depth sampled in frame t+1 where the HMP visibility V > 0.5, the rigid z elsewhere.
+    vis = torch.tensor([[[[1.0, 0.9, 0.2, 0.0], [1.0, 0.0, 1.0, 0.0]]]])
+    parsed = type("P", (), {"visibility": vis, "sampled_depth": torch.full_like(vis, 4.0),
+                            "projected_depth": torch.full_like(vis, 8.0)})()
+    sample = {"K": torch.tensor([[100.0, 0, 2], [0, 100.0, 1], [0, 0, 1]])}
+    nets = _FakeNets((2, 4), 2.0)
+    fw = torch.zeros(1, 2, 2, 4)
+    fw[:, 0] = 1.5
+    monkeypatch.setattr(cli, "_kitti_flow_samples", lambda args, need_K: (nets, lambda stem: sample))
+    monkeypatch.setattr(cli, "_hmp", lambda n, s, scale=None: (torch.full((2, 1, 2, 4), 2.0), fw, parsed))
+    args = cli.build_parser().parse_args(["sceneflow", "--gt", "unused", "--checkpoint", "unused"])
+    # disp_occ_0 = 27 px: GT depth 100 * 0.54 / 27 = 2 m = the network's depth, ratio 1.
+    p0, p1, flow = cli._ckpt_sceneflow(args)("000000_10", np.full((2, 4), 27.0))
+    np.testing.assert_allclose(p0, np.full((2, 4), 27.0), rtol=1e-12)
+    np.testing.assert_allclose(p1, [[13.5, 13.5, 6.75, 6.75], [13.5, 6.75, 13.5, 6.75]], rtol=1e-12)
+    assert flow.shape == (2, 4, 2) and np.allclose(flow[..., 0], 1.5) and np.allclose(flow[..., 1], 0)
