@@ -19,8 +19,9 @@ import torch
 
 from conftest import SHARED
 from epc import eval as cli
-from epc import evaluate as ev
-from epc import synthetic_eval
+from epc import metrics as ev
+from epc.protocols import checkpoint as ckpt
+from epc.protocols import synthetic as synthetic_eval
 from epc.data import io
 
 DATA = os.path.join(SHARED, "data")
@@ -716,7 +717,7 @@ def test_synthetic_median_scale_mask():
 
 
 class _OracleNets:
-    """Stands in for epc.inference.Networks on _oracle_dataset: reads the frame index from the image.
+    """Stands in for epc.runs.Networks on _oracle_dataset: reads the frame index from the image.
 
     depth: half the GT (median scaling must find 2), except pixel (0, 0), outside the Garg crop, at the
     GT itself (2x too far after scaling); flow: the GT plus (1, 0) px on occluded pixels; poses: the GT
@@ -782,7 +783,7 @@ def test_synthetic_evaluate_networks_protocol():
     assert r["flow"] == pytest.approx({"epe_all": 1 / 12, "epe_noc": 0.0, "epe_occ": 1.0}, abs=1e-6)
     # Odometry: chained T_{i -> i+1}^-1 rebuild the (rotating) trajectory up to scale: ATE 0.
     assert r["odometry"]["ate_mean"] == pytest.approx(0, abs=1e-6)
-    assert set(r["segmentation"]) == {"pixel_acc", "mean_acc", "miou", "fwiou"}
+    assert set(r["segmentation"]) == {"pixel_acc", "mean_acc", "miou", "fwiou", "iou_static", "iou_moving"}
 
 
 def test_ate_5frame_first_position_offset_not_removed():
@@ -908,10 +909,10 @@ def test_checkpoint_moving_scale_uses_the_focal_at_gt_size(monkeypatch):
         seen.append(scale)
         return None, None, Parsed()
 
-    monkeypatch.setattr(cli, "_kitti_flow_samples", lambda args, need_K: (nets, lambda stem: sample))
-    monkeypatch.setattr(cli, "_hmp", fake_hmp)
+    monkeypatch.setattr(ckpt, "kitti_flow_samples", lambda args, nets, need_K: lambda stem: sample)
+    monkeypatch.setattr(ckpt, "parse_frame_pair", fake_hmp)
     args = cli.build_parser().parse_args(["segmentation", "--gt", "unused", "--checkpoint", "unused"])
-    mask, scale = cli._ckpt_moving(args)("000000_10", (8, 16))
+    mask, scale = ckpt.moving_predictor(args, nets)("000000_10", (8, 16))
     assert scale == pytest.approx(2.7, rel=1e-12) and seen == [scale]
     assert mask.shape == (8, 16) and not mask.any()
 
@@ -925,11 +926,11 @@ def test_checkpoint_sceneflow_depth_of_the_moved_point(monkeypatch):
     nets = _FakeNets((2, 4), 2.0)
     fw = torch.zeros(1, 2, 2, 4)
     fw[:, 0] = 1.5
-    monkeypatch.setattr(cli, "_kitti_flow_samples", lambda args, need_K: (nets, lambda stem: sample))
-    monkeypatch.setattr(cli, "_hmp", lambda n, s, scale=None: (torch.full((2, 1, 2, 4), 2.0), fw, parsed))
+    monkeypatch.setattr(ckpt, "kitti_flow_samples", lambda args, nets, need_K: lambda stem: sample)
+    monkeypatch.setattr(ckpt, "parse_frame_pair", lambda n, s, scale=None: (torch.full((2, 1, 2, 4), 2.0), fw, parsed))
     args = cli.build_parser().parse_args(["sceneflow", "--gt", "unused", "--checkpoint", "unused"])
     # disp_occ_0 = 27 px: GT depth 100 * 0.54 / 27 = 2 m = the network's depth, ratio 1.
-    p0, p1, flow = cli._ckpt_sceneflow(args)("000000_10", np.full((2, 4), 27.0))
+    p0, p1, flow = ckpt.sceneflow_predictor(args, nets)("000000_10", np.full((2, 4), 27.0))
     np.testing.assert_allclose(p0, np.full((2, 4), 27.0), rtol=1e-12)
     np.testing.assert_allclose(p1, [[13.5, 13.5, 6.75, 6.75], [13.5, 6.75, 13.5, 6.75]], rtol=1e-12)
     assert flow.shape == (2, 4, 2) and np.allclose(flow[..., 0], 1.5) and np.allclose(flow[..., 1], 0)
