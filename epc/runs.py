@@ -132,13 +132,19 @@ def load_run(path: str) -> tuple[cfg.TrainConfig, dict[str, nn.Module]]:
     if not os.path.exists(ckpt):
         raise FileNotFoundError(f"{ckpt}: no checkpoint (expected a run directory of epc.train or a checkpoint.pt)")
     state, config = read_checkpoint(ckpt)
+    return config, _networks_with(config, state["networks"], ckpt)
+
+
+def _networks_with(config: cfg.TrainConfig, saved: Mapping[str, Any], path: str) -> dict[str, nn.Module]:
+    """The configuration's networks holding the saved state dicts; ValueError naming the file and the
+    network whose weights do not fit."""
     nets = build_networks(config)
     for name, net in nets.items():
         try:
-            net.load_state_dict(state["networks"][name])
+            net.load_state_dict(saved[name])
         except (KeyError, RuntimeError) as error:
-            raise ValueError(f"{ckpt}: the {name} network does not match the saved configuration ({error})") from None
-    return config, nets
+            raise ValueError(f"{path}: the {name} network does not match the saved configuration ({error})") from None
+    return nets
 
 
 def save_weights(config: cfg.TrainConfig, nets: "Mapping[str, nn.Module] | Networks", path: str) -> str:
@@ -174,12 +180,7 @@ def load_weights(path: str, size: Sequence[int] | None = None, device: str | tor
         config = cfg.from_dict(json.loads(state["config"]))
     except (ValueError, TypeError, KeyError) as e:
         raise ValueError(f"{path}: the configuration cannot be read ({e})") from None
-    nets = build_networks(config)
-    for name, net in nets.items():
-        try:
-            net.load_state_dict(state["networks"][name])
-        except (KeyError, RuntimeError) as error:
-            raise ValueError(f"{path}: the {name} network does not match the saved configuration ({error})") from None
+    nets = _networks_with(config, state["networks"], path)
     return config, Networks(nets, size or (config.data.height, config.data.width), device)
 
 
