@@ -1,7 +1,9 @@
 // Structural matching cost of EPC++ (method.md, "Losses"), per pixel:
-//   s = mean_c [(1 - beta) |x - y| + beta (1 - clamp(SSIM(x, y), 0, 1)) / 2]
+//   s = mean_c [(1 - beta) |x - y| + beta clamp((1 - SSIM(x, y)) / 2, 0, 1)]
 // with SSIM over 3x3 windows of the reflection-padded planes (C1 = 0.01^2,
-// C2 = 0.03^2). One pass replaces the ~40 elementwise tensors of the PyTorch
+// C2 = 0.03^2). The clamp is the one monodepth2 and its predecessors apply: it acts
+// only where SSIM leaves [-1, 1] (rounding), so an anti-correlated window (SSIM < 0)
+// keeps its cost above 1/2 and its gradient. One pass replaces the ~40 elementwise tensors of the PyTorch
 // formula (epc_ops.reference.structural_cost), which were about a third of a
 // default-run stage-1 training step (73 of ~250 ms). Float32 planes come in and go out
 // in float32, with the arithmetic in double (a nearly flat window's variance is a
@@ -128,16 +130,16 @@ at::Tensor structural_cost(const at::Tensor& image_in, const at::Tensor& synthes
     const T* yp = y.data_ptr<T>();
     T* cp = per_channel.data_ptr<T>();
     using A = double;   // as the backward (see there)
-    const A l1_weight = 1 - beta, ssim_weight = beta / 2;
+    const A l1_weight = 1 - beta, ssim_weight = beta;
     at::parallel_for(0, B * C, 1, [&](int64_t begin, int64_t end) {
       WindowStats<A> s;
       for (int64_t plane = begin; plane < end; ++plane) {
         const int64_t offset = plane * H * W;
         window_stats(xp + offset, yp + offset, H, W, s);
         for (int64_t p = 0; p < H * W; ++p) {
-          const A ssim = clamp01(ssim_of(s.mx[p], s.my[p], s.xx[p], s.yy[p], s.xy[p]).value);
+          const A ssim = ssim_of(s.mx[p], s.my[p], s.xx[p], s.yy[p], s.xy[p]).value;
           cp[offset + p] = T(l1_weight * std::abs(A(xp[offset + p]) - A(yp[offset + p])) +
-                             ssim_weight * (A(1) - ssim));
+                             ssim_weight * clamp01((A(1) - ssim) / 2));
         }
       }
     });
@@ -245,8 +247,10 @@ std::tuple<at::Tensor, at::Tensor> structural_cost_backward(
         for (int64_t p = 0; p < n; ++p) {
           const A mx = s.mx[p], my = s.my[p];
           const Ssim<A> w = ssim_of(mx, my, s.xx[p], s.yy[p], s.xy[p]);
-          // The clamp passes the gradient on [0, 1] (as torch.clamp), nothing elsewhere or at NaN.
-          if (!(w.value >= A(0) && w.value <= A(1))) {
+          // The clamp of (1 - SSIM) / 2 passes the gradient on [0, 1] (as torch.clamp), nothing
+          // elsewhere or at NaN.
+          const A dissimilarity = (A(1) - w.value) / 2;
+          if (!(dissimilarity >= A(0) && dissimilarity <= A(1))) {
             dmx[p] = dmy[p] = dsq[p] = dxy[p] = A(0);
             continue;
           }

@@ -50,15 +50,17 @@ def grid_sample_warp(x, flow, padding_mode="zeros"):
 
 
 def monodepth2_structural_cost(image, synthesized, beta=reference.SSIM_BETA):
-    """The usual PyTorch structural cost: monodepth2's SSIM (ReflectionPad2d(1), five AvgPool2d(3, 1)) and L1."""
+    """The usual PyTorch structural cost: monodepth2's SSIM loss (ReflectionPad2d(1), five AvgPool2d(3, 1),
+    clamp((1 - SSIM) / 2, 0, 1)) and L1, mean over channels."""
     x, y = F.pad(image, (1, 1, 1, 1), mode="reflect"), F.pad(synthesized, (1, 1, 1, 1), mode="reflect")
     mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
     sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
     sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
     sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
     c1, c2 = reference.SSIM_C1, reference.SSIM_C2
-    ssim = ((2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (sigma_x + sigma_y + c2))
-    cost = (1 - beta) * (image - synthesized).abs() + beta * (1 - ssim.clamp(0, 1)) / 2
+    ssim_n = (2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)
+    ssim_d = (mu_x ** 2 + mu_y ** 2 + c1) * (sigma_x + sigma_y + c2)
+    cost = (1 - beta) * (image - synthesized).abs() + beta * torch.clamp((1 - ssim_n / ssim_d) / 2, 0, 1)
     return cost.mean(1, keepdim=True)
 
 

@@ -380,11 +380,13 @@ _refuse_double_backward("epc::structural_cost_backward", "structural_cost")
 
 def structural_cost(image, synthesized, beta=SSIM_BETA):
     """The structural matching cost of EPC++ per pixel, mean over channels:
-    ``(1 - beta) |image - synthesized| + beta (1 - SSIM(image, synthesized)) / 2``.
+    ``(1 - beta) |image - synthesized| + beta clamp((1 - SSIM(image, synthesized)) / 2, 0, 1)``.
 
     SSIM over 3x3 windows of the reflection-padded planes (a size-1 axis repeats its
-    only entry), ``C1 = 0.01^2``, ``C2 = 0.03^2`` (images in [0, 1]), clamped to [0, 1]
-    (the gradient passes where SSIM is in [0, 1], as ``torch.clamp``'s).
+    only entry), ``C1 = 0.01^2``, ``C2 = 0.03^2`` (images in [0, 1]). The clamp is
+    monodepth2's: SSIM lies in [-1, 1] up to rounding, so an anti-correlated window
+    (SSIM < 0) costs more than 1/2 of beta and keeps its gradient; the gradient is zero
+    only where ``(1 - SSIM) / 2`` leaves [0, 1] (as ``torch.clamp``'s).
 
     Args:
         image, synthesized: (B, C, H, W), the same shape, dtype and device.

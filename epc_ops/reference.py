@@ -121,7 +121,8 @@ def _box_mean3(x):
 
 
 def ssim(x, y):
-    """SSIM map over 3x3 windows (mean of the reflection-padded planes), clamped to [0, 1]."""
+    """SSIM map over 3x3 windows (mean of the reflection-padded planes), in [-1, 1] up to rounding;
+    unclamped (the structural cost clamps (1 - SSIM) / 2)."""
     x, y = _reflect_pad1(x), _reflect_pad1(y)
     mu_x, mu_y = _box_mean3(x), _box_mean3(y)
     sigma_x = _box_mean3(x * x) - mu_x ** 2
@@ -129,13 +130,15 @@ def ssim(x, y):
     sigma_xy = _box_mean3(x * y) - mu_x * mu_y
     numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
     denominator = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
-    return (numerator / denominator).clamp(0, 1)
+    return numerator / denominator
 
 
 def structural_cost(image, synthesized, beta=SSIM_BETA):
     """Reference of epc_ops.structural_cost: (B, 1, H, W) mean over channels of
-    (1 - beta) |image - synthesized| + beta (1 - SSIM) / 2 (NaN for C = 0, as a mean over nothing)."""
+    (1 - beta) |image - synthesized| + beta clamp((1 - SSIM) / 2, 0, 1) (NaN for C = 0, as a mean
+    over nothing). The clamp is monodepth2's: SSIM < 0 (anti-correlated windows) keeps its
+    gradient; the clamp acts only on rounding outside [-1, 1]."""
     l1 = (1 - beta) * (image - synthesized).abs()
     if image.shape[2] == 0 or image.shape[3] == 0:
         return l1.mean(1, keepdim=True)   # empty, still in the graph
-    return (l1 + beta * (1 - ssim(image, synthesized)) / 2).mean(1, keepdim=True)
+    return (l1 + beta * ((1 - ssim(image, synthesized)) / 2).clamp(0, 1)).mean(1, keepdim=True)
