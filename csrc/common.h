@@ -76,23 +76,32 @@ inline at::Tensor no_grad_placeholder(const at::Tensor& like) {
   return at::empty({0}, like.options());
 }
 
-// One cache line of T as a GCC/Clang vector: the compiler maps it onto one
-// AVX-512 register, two AVX2 registers or four SSE registers, whatever the
-// -march. load/store are unaligned.
+// The widest vector register of the target as a GCC/Clang vector type: 64 bytes with
+// AVX-512, 32 with AVX2, 16 otherwise (the portable x86-64 baseline, SSE2). A vector
+// wider than the registers is legal but GCC lowers many of its integer and select
+// operations to scalar code through the stack (it made the bilinear taps 10x slower on
+// AVX2), so the width follows the target. load/store are unaligned.
+#if defined(__AVX512F__)
+constexpr int kVectorBytes = 64;
+#elif defined(__AVX2__)
+constexpr int kVectorBytes = 32;
+#else
+constexpr int kVectorBytes = 16;
+#endif
 template <typename T>
 struct SimdOf;
 template <>
 struct SimdOf<float> {
-  typedef float type __attribute__((vector_size(64)));
+  typedef float type __attribute__((vector_size(kVectorBytes)));
 };
 template <>
 struct SimdOf<double> {
-  typedef double type __attribute__((vector_size(64)));
+  typedef double type __attribute__((vector_size(kVectorBytes)));
 };
 template <typename T>
 using Simd = typename SimdOf<T>::type;
 template <typename T>
-constexpr int64_t kSimdWidth = 64 / sizeof(T);
+constexpr int64_t kSimdWidth = kVectorBytes / sizeof(T);
 
 template <typename T>
 inline Simd<T> load(const T* p) {
