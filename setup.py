@@ -1,7 +1,10 @@
 """Builds the C++ extension epc_ops._C (see README, "Building").
 
 Environment variables:
-  EPC_PORTABLE=1   no -march=native (for a binary that must run on other CPUs)
+  EPC_PORTABLE=1   no -march=native (for a binary that must run on other CPUs); such a build
+                   is not copied into the source tree's epc_ops/ (build it with --inplace to
+                   put it there), so that it can sit beside the native one, e.g. for
+                   `python -m epc_ops.bench --portable DIR`
   EPC_SANITIZE=1   AddressSanitizer + UndefinedBehaviorSanitizer build (-O1 -g), for
                    .ci/sanitize; it needs the ASan runtime preloaded (README, "Hardening")
   EIGEN_INCLUDE_DIR  where Eigen lives, if not /usr/include/eigen3
@@ -70,13 +73,16 @@ class BuildAndCopyInPlace(BuildExtension):
     Without it, `python -m epc.train` run from a checkout would import the
     checkout's epc_ops/ (the current directory comes first on sys.path),
     which has no compiled library, instead of the installed one. A sanitized
-    build (EPC_SANITIZE=1) is never copied: it stays where --build-lib puts it.
+    build (EPC_SANITIZE=1) or a portable one (EPC_PORTABLE=1) is never copied: it
+    stays where --build-lib puts it.
     """
 
     def run(self):
         super().run()
         if os.environ.get("EPC_SANITIZE") == "1":
             return  # a sanitized library loads only with the ASan runtime preloaded: keep it out of the tree
+        if os.environ.get("EPC_PORTABLE") == "1":
+            return  # kept beside the native library (see the module docstring)
         for ext in self.extensions:
             built = self.get_ext_fullpath(ext.name)
             target = os.path.join(HERE, *ext.name.split(".")[:-1], os.path.basename(built))

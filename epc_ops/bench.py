@@ -1,17 +1,33 @@
-"""Operator benchmark: ``python -m epc_ops.bench [--op NAME ...] [--repeats N]``.
+"""Operator benchmark: ``python -m epc_ops.bench [--op NAME ...] [--repeats N] [--portable DIR]``.
 
-For each operator and shape of ops.md it times, in this one process and after
-warm-up, the median milliseconds of the forward and of forward+backward for
-our C++ kernel, the pure-PyTorch reference and the best existing CPU
-implementation (for warp: grid_sample; for structural_cost: monodepth2's SSIM,
-reflection padding and five 3x3 average poolings; for the others the reference
-*is* that implementation: one scatter_add over 4 corners, the loop over the 81
-shifts, the monodepth2-style composition). It prints ratios, and the floor: the bytes
-that must move at 15 GB/s or the FLOPs at 254 GFLOP/s (the float32 ceilings
-measured on this machine kind), whichever is larger.
+For each operator and shape of ops.md it times, in this one process and after warm-up, our
+C++ kernel, the pure-PyTorch reference and the best existing CPU implementation (for warp:
+grid_sample; for structural_cost: monodepth2's SSIM loss, reflection padding and five 3x3
+average poolings; for the others the reference *is* that implementation: one scatter_add over
+4 corners, the loop over the 81 shifts, the monodepth2-style composition). The implementations
+take turns, one timed sample each per round, so a change in the machine's load hits them all
+alike; the medians of the forward (no autograd) and of forward+backward are reported, and
+backward = forward+backward - forward.
+
+The floor of a case is the bytes its forward+backward must read and write at the copy
+bandwidth, or its FLOPs at the float32 matrix-multiply rate, whichever is larger; both
+ceilings are measured at start-up in this process with its threads. "GB/s" / "GF/s" is what
+our forward+backward achieves against that floor's bytes or FLOPs.
+
+--portable DIR adds a column: our forward+backward from a second build of the library, made
+without -march=native (the one a binary wheel ships):
+    EPC_PORTABLE=1 python setup.py build_ext --build-lib build/portable --build-temp build/portable-temp
+    python -m epc_ops.bench --portable build/portable
+It runs in a child process (one process can hold only one epc library), taking its turn in
+every round.
 """
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import torch
@@ -20,22 +36,30 @@ import torch.nn.functional as F
 import epc_ops
 from epc_ops import reference
 
-COPY_BYTES_PER_S = 15e9
-FP32_FLOPS_PER_S = 254e9
-
 IMAGE_SHAPES = [(4, 3, 256, 832), (4, 3, 128, 416)]
 PWC_SHAPES = [(4, 32, 64, 208), (4, 64, 32, 104), (4, 96, 16, 52), (4, 128, 8, 26), (4, 196, 4, 13)]
+MIN_SAMPLE_S = 2e-3   # a timed sample repeats a call until it lasts this long (tiny shapes)
 
 
-def median_ms(fn, repeats, min_seconds=0.2):
-    fn()  # warm-up (allocator, thread pool, caches)
-    times = []
-    deadline = time.perf_counter() + min_seconds
-    while len(times) < repeats or (time.perf_counter() < deadline and len(times) < 10 * repeats):
-        start = time.perf_counter()
+def measure_ceilings(seconds=0.3):
+    """(copy bytes/s, float32 FLOP/s) of this process: the best of repeated 64 MiB copies
+    (read + write counted) and 1024^3 matrix products."""
+    src = torch.rand(16 << 20)
+    dst = torch.empty_like(src)
+    a, b = torch.rand(1024, 1024), torch.rand(1024, 1024)
+
+    def best(fn):
         fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+        times, deadline = [], time.perf_counter() + seconds
+        while time.perf_counter() < deadline or len(times) < 3:
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        return min(times)
+
+    copy_s = best(lambda: dst.copy_(src))
+    mm_s = best(lambda: torch.mm(a, b))
+    return 2 * src.numel() * 4 / copy_s, 2 * 1024 ** 3 / mm_s
 
 
 def grid_sample_warp(x, flow, padding_mode="zeros"):
@@ -65,42 +89,127 @@ def monodepth2_structural_cost(image, synthesized, beta=reference.SSIM_BETA):
 
 
 class Case:
-    """One operator at one shape: inputs, the implementations, and the floor."""
+    """One operator at one shape: inputs, the implementations, and the floor's bytes and FLOPs."""
 
     def __init__(self, op, shape, make_inputs, impls, floor_bytes, floor_flops=0.0):
         self.op, self.shape, self.make_inputs, self.impls = op, shape, make_inputs, impls
-        self.floor_ms = 1e3 * max(floor_bytes / COPY_BYTES_PER_S, floor_flops / FP32_FLOPS_PER_S)
+        self.floor_bytes, self.floor_flops = floor_bytes, floor_flops
+
+    def floor_ms(self, copy_bytes_per_s, flops_per_s):
+        return 1e3 * max(self.floor_bytes / copy_bytes_per_s, self.floor_flops / flops_per_s)
 
 
-def _first(out):
-    return out[0] if isinstance(out, tuple) else out
+class Timer:
+    """One implementation of one case: fwd() and fwd_bwd() each time one sample (ms per call)."""
+
+    def __init__(self, fn, inputs):
+        self.fn, self.inputs = fn, inputs
+        self.leaves = [t.detach().requires_grad_(t.is_floating_point()) if isinstance(t, torch.Tensor) else t
+                       for t in inputs]
+        outs = self._outputs(self.leaves)
+        gen = torch.Generator().manual_seed(1)
+        self.seeds = [torch.randn(o.shape, generator=gen, dtype=o.dtype) for o in outs]
+        self.calls = {}
+        for kind in ("fwd", "fwd_bwd"):   # warm-up, and the calls per sample
+            self.calls[kind] = 1
+            once = self._sample(kind)
+            self.calls[kind] = max(1, int(MIN_SAMPLE_S / max(once, 1e-9)))
+
+    def _outputs(self, args):
+        out = self.fn(*args)
+        return out if isinstance(out, tuple) else (out,)
+
+    def _run(self, kind):
+        if kind == "fwd":
+            with torch.no_grad():
+                self.fn(*self.inputs)
+            return
+        for t in self.leaves:
+            if isinstance(t, torch.Tensor):
+                t.grad = None
+        pairs = [(o, g) for o, g in zip(self._outputs(self.leaves), self.seeds) if o.requires_grad]
+        torch.autograd.backward([o for o, _ in pairs], [g for _, g in pairs])
+
+    def _sample(self, kind):
+        start = time.perf_counter()
+        for _ in range(self.calls[kind]):
+            self._run(kind)
+        return (time.perf_counter() - start) / self.calls[kind]
+
+    def sample(self):
+        return 1e3 * self._sample("fwd"), 1e3 * self._sample("fwd_bwd")
 
 
-def time_case(case, repeats):
-    inputs = case.make_inputs()
-    grads_seed = None
-    row = {}
-    for name, fn in case.impls.items():
-        with torch.no_grad():
-            fwd = median_ms(lambda: fn(*inputs), repeats)
-        leaves = [t.detach().requires_grad_(t.is_floating_point()) if isinstance(t, torch.Tensor) else t
-                  for t in inputs]
-        if grads_seed is None:
-            out = fn(*leaves)
-            outs = out if isinstance(out, tuple) else (out,)
-            grads_seed = [torch.randn_like(o) for o in outs]
+def _inputs(case, index):
+    torch.manual_seed(1000 + index)   # the same inputs in the portable child
+    return case.make_inputs()
 
-        def forward_backward():
-            for t in leaves:
-                if isinstance(t, torch.Tensor):
-                    t.grad = None
-            out = fn(*leaves)
-            outs = out if isinstance(out, tuple) else (out,)
-            differentiable = [(o, g) for o, g in zip(outs, grads_seed) if o.requires_grad]
-            torch.autograd.backward([o for o, _ in differentiable], [g for _, g in differentiable])
 
-        row[name] = (fwd, median_ms(forward_backward, repeats))
-    return row
+class PortableChild:
+    """Our kernels from another build of epc_ops._C, in a child process that times one case
+    sample at a time on request (see the module docstring)."""
+
+    def __init__(self, build_dir, ops, small, threads):
+        libs = [f for f in os.listdir(os.path.join(build_dir, "epc_ops")) if f.startswith("_C") and f.endswith(".so")]
+        if not libs:
+            raise SystemExit(f"epc_ops.bench: no epc_ops/_C*.so under {build_dir}")
+        self.tmp = tempfile.TemporaryDirectory()
+        package = os.path.join(self.tmp.name, "epc_ops")
+        os.mkdir(package)
+        here = os.path.dirname(os.path.abspath(__file__))
+        for f in os.listdir(here):
+            if f.endswith(".py"):
+                os.symlink(os.path.join(here, f), os.path.join(package, f))
+        os.symlink(os.path.abspath(os.path.join(build_dir, "epc_ops", libs[0])), os.path.join(package, libs[0]))
+        env = dict(os.environ, PYTHONPATH=self.tmp.name)
+        argv = [sys.executable, "-P", "-m", "epc_ops.bench", "--serve", "--threads", str(threads), "--op", *ops]
+        if small:
+            argv.append("--small")
+        self.proc = subprocess.Popen(argv, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        hello = json.loads(self.proc.stdout.readline())
+        self.library = os.path.realpath(hello["library"])
+
+    def ask(self, request):
+        self.proc.stdin.write(json.dumps(request) + "\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def close(self):
+        self.proc.stdin.close()
+        self.proc.wait()
+        self.tmp.cleanup()
+
+
+def serve(ops, small):
+    """The portable child: {"case": i, "prepare": true} builds the timer, {"case": i} times one sample."""
+    print(json.dumps({"library": epc_ops._C.__file__ if hasattr(epc_ops, "_C") else ""}), flush=True)
+    all_cases = cases(ops, small)
+    timers = {}
+    for line in sys.stdin:
+        request = json.loads(line)
+        i = request["case"]
+        if request.get("prepare"):
+            timers = {i: Timer(all_cases[i].impls["ours"], _inputs(all_cases[i], i))}
+            print(json.dumps({"ok": True}), flush=True)
+        else:
+            print(json.dumps(timers[i].sample()), flush=True)
+
+
+def time_case(case, index, repeats, child=None):
+    """{impl: (median fwd ms, median fwd+bwd ms)}, the implementations (and the child) taking turns."""
+    inputs = _inputs(case, index)
+    timers = {name: Timer(fn, inputs) for name, fn in case.impls.items()}
+    samples = {name: [] for name in timers}
+    if child is not None:
+        child.ask({"case": index, "prepare": True})
+        samples["portable"] = []
+    for _ in range(repeats):
+        for name, timer in timers.items():
+            samples[name].append(timer.sample())
+        if child is not None:
+            samples["portable"].append(child.ask({"case": index}))
+    return {name: (statistics.median(f for f, _ in s), statistics.median(fb for _, fb in s))
+            for name, s in samples.items()}
 
 
 def cases(selected, small=False):
@@ -161,26 +270,53 @@ def main(argv=None):
     ops = ["warp", "splat", "cost_volume", "rigid_flow", "structural_cost"]
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--op", nargs="*", default=ops, choices=ops, help="operators to time (default: all)")
-    parser.add_argument("--repeats", type=int, default=7, help="timed repeats per cell (median reported)")
+    parser.add_argument("--repeats", type=int, default=9, help="rounds of timed samples per case (medians reported)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--small", action="store_true", help="1/8 of every image side: a quick smoke run")
+    parser.add_argument("--portable", metavar="DIR", default=None,
+                        help="a build folder (--build-lib) of an EPC_PORTABLE=1 build: adds its column")
+    parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, median ms over >= {args.repeats} repeats")
-    header = (f"{'op':<12} {'shape':<18} {'impl':<12} {'fwd':>8} {'fwd+bwd':>9} "
-              f"{'speed-up fwd':>12} {'fwd+bwd':>8} {'floor':>7} {'x floor':>8}")
+    if args.serve:
+        return serve(args.op, args.small)
+    copy_bw, mm_flops = measure_ceilings()
+    child = PortableChild(args.portable, args.op, args.small, torch.get_num_threads()) if args.portable else None
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, median ms of {args.repeats} "
+          f"interleaved rounds; ceilings measured here: copy {copy_bw / 1e9:.1f} GB/s, "
+          f"matmul {mm_flops / 1e9:.0f} GFLOP/s")
+    if child is not None:
+        print(f"portable: {child.library}")
+    header = (f"{'op':<15} {'shape':<15} {'impl':<11} {'fwd':>7} {'bwd':>7} {'fwd+bwd':>8} "
+              f"{'x fwd':>6} {'x f+b':>6} {'floor':>6} {'x floor':>7} {'achieved':>14}"
+              + (f" {'portable':>8} {'x floor':>7}" if child else ""))
     print(header)
     print("-" * len(header))
-    for case in cases(args.op, args.small):
-        row = time_case(case, args.repeats)
-        ours_f, ours_fb = row["ours"]
-        for name, (fwd, fb) in row.items():
-            is_ours = name == "ours"
-            speed = "" if is_ours else f"{fwd / ours_f:>11.1f}x {fb / ours_fb:>7.1f}x"
-            floor = f"{case.floor_ms:>7.2f} {ours_fb / case.floor_ms:>7.1f}x" if is_ours else ""
-            print(f"{case.op:<12} {str(case.shape).replace(' ', ''):<18} {name:<12} {fwd:>8.2f} {fb:>9.2f} "
-                  f"{speed:>21} {floor}")
+    try:
+        for index, case in enumerate(cases(args.op, args.small)):
+            row = time_case(case, index, args.repeats, child)
+            floor = case.floor_ms(copy_bw, mm_flops)
+            ours_f, ours_fb = row["ours"]
+            for name, (fwd, fb) in row.items():
+                if name == "portable":
+                    continue
+                line = (f"{case.op:<15} {str(case.shape).replace(' ', ''):<15} {name:<11} {fwd:>7.2f} "
+                        f"{fb - fwd:>7.2f} {fb:>8.2f}")
+                if name == "ours":
+                    compute_bound = case.floor_flops / mm_flops > case.floor_bytes / copy_bw
+                    achieved = (f"{case.floor_flops / fb / 1e6:>6.1f}/{mm_flops / 1e9:.0f} GF/s" if compute_bound
+                                else f"{case.floor_bytes / fb / 1e6:>6.1f}/{copy_bw / 1e9:.0f} GB/s")
+                    line += f" {'':>6} {'':>6} {floor:>6.2f} {fb / floor:>6.1f}x {achieved:>14}"
+                    if child is not None:
+                        pf = row["portable"][1]
+                        line += f" {pf:>8.2f} {pf / floor:>6.1f}x"
+                else:
+                    line += f" {fwd / ours_f:>5.1f}x {fb / ours_fb:>5.1f}x"
+                print(line, flush=True)
+    finally:
+        if child is not None:
+            child.close()
 
 
 if __name__ == "__main__":
