@@ -70,8 +70,10 @@ inline void load_pairs(const float* plane, const int32_t* base, Simd<float>& lo,
   constexpr int kQuads = kSimdWidth<float> / 2;   // 64-bit pairs per 128-bit half
   __m128 q[kQuads];
   for (int h = 0; h < kQuads; ++h) {
-    const __m128 pair = _mm_castpd_ps(_mm_load_sd(reinterpret_cast<const double*>(plane + base[2 * h])));
-    q[h] = _mm_loadh_pi(pair, reinterpret_cast<const __m64*>(plane + base[2 * h + 1]));
+    double first, second;   // memcpy: the pairs are only 4-byte aligned
+    std::memcpy(&first, plane + base[2 * h], sizeof(first));
+    std::memcpy(&second, plane + base[2 * h + 1], sizeof(second));
+    q[h] = _mm_castpd_ps(_mm_set_pd(second, first));
   }
 #if defined(__AVX2__)
   // q[h] = (lo, hi) of lanes 2h, 2h + 1; 128-bit halves (q0, q2) and (q1, q3) give, per half,

@@ -10,7 +10,8 @@
 // difference of nearly equal moments).
 //
 // Each (b, c) plane is one thread's work (deterministic for any thread count).
-// Window sums are separable: 3-sums along each padded row, then 3-sums of rows.
+// Window sums are separable: 3-sums along each padded row, then 3-sums of rows, made one
+// output row at a time from a ring of three row-sum rows (both passes).
 // The backward writes, per window, the derivative of its SSIM with respect to
 // its five statistics (means, second moments, cross moment), sums those over
 // the windows that hold each padded pixel (a zero-padded 3x3 box sum) and
@@ -34,30 +35,40 @@ inline int64_t reflect(int64_t k, int64_t n) {
   return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i);
 }
 
-// Per output pixel of one plane: the window means of x, y, x^2, y^2, xy.
-template <typename T>
-struct WindowStats {
-  std::vector<T> mx, my, xx, yy, xy;
+// The window means of x, y, x^2, y^2, xy of one plane, one output row at a time:
+// row_fn(i, m) gets m[q * W + j] for quantity q (mean x, mean y, mean x^2, mean y^2,
+// mean xy) at pixel (i, j). Row 3-sums of the padded rows live in a ring of three rows,
+// so a plane's statistics never leave the cache (they were five plane-sized arrays of
+// doubles, written once and read back, per pass). A: the arithmetic type.
+template <typename A>
+struct StatsScratch {
+  std::vector<A> ring, means, px, py;
+  std::vector<int64_t> cols;
 };
 
-// A: the arithmetic type (double in both passes, float32 planes too: see the backward).
-template <typename T, typename A>
-void window_stats(const T* x, const T* y, int64_t H, int64_t W, WindowStats<A>& s) {
-  const int64_t n = H * W, Wp = W + 2;
-  for (auto* v : {&s.mx, &s.my, &s.xx, &s.yy, &s.xy}) v->resize(n);
-  std::vector<int64_t> cols(Wp);
-  for (int64_t k = 0; k < Wp; ++k) cols[k] = reflect(k, W);
-  // Row 3-sums of the five quantities for each padded row, then 3-sums of those rows.
-  std::vector<A> h(5 * (H + 2) * W), px(Wp), py(Wp);
-  for (int64_t k = 0; k < H + 2; ++k) {
+template <typename T, typename A, typename F>
+void for_each_stats_row(const T* x, const T* y, int64_t H, int64_t W, StatsScratch<A>& s,
+                        const F& row_fn) {
+  const int64_t Wp = W + 2;
+  s.ring.resize(3 * 5 * W);
+  s.means.resize(5 * W);
+  s.px.resize(Wp);
+  s.py.resize(Wp);
+  s.cols.resize(Wp);
+  for (int64_t k = 0; k < Wp; ++k) s.cols[k] = reflect(k, W);
+  // Row 3-sums of the five quantities of padded row k, into ring slot k % 3.
+  const auto row_sums = [&](int64_t k) {
     const T* xr = x + reflect(k, H) * W;
     const T* yr = y + reflect(k, H) * W;
-    for (int64_t j = 0; j < Wp; ++j) px[j] = xr[cols[j]], py[j] = yr[cols[j]];
-    A* hx = &h[(0 * (H + 2) + k) * W];
-    A* hy = &h[(1 * (H + 2) + k) * W];
-    A* hxx = &h[(2 * (H + 2) + k) * W];
-    A* hyy = &h[(3 * (H + 2) + k) * W];
-    A* hxy = &h[(4 * (H + 2) + k) * W];
+    A* px = s.px.data();
+    A* py = s.py.data();
+    for (int64_t j = 0; j < Wp; ++j) px[j] = xr[s.cols[j]], py[j] = yr[s.cols[j]];
+    A* h = &s.ring[(k % 3) * 5 * W];
+    A* hx = h;
+    A* hy = h + W;
+    A* hxx = h + 2 * W;
+    A* hyy = h + 3 * W;
+    A* hxy = h + 4 * W;
     for (int64_t j = 0; j < W; ++j) {
       const A a0 = px[j], a1 = px[j + 1], a2 = px[j + 2];
       const A b0 = py[j], b1 = py[j + 1], b2 = py[j + 2];
@@ -67,15 +78,18 @@ void window_stats(const T* x, const T* y, int64_t H, int64_t W, WindowStats<A>& 
       hyy[j] = b0 * b0 + b1 * b1 + b2 * b2;
       hxy[j] = a0 * b0 + a1 * b1 + a2 * b2;
     }
-  }
-  std::vector<A>* outs[5] = {&s.mx, &s.my, &s.xx, &s.yy, &s.xy};
+  };
   const A ninth = A(1) / A(9);
-  for (int q = 0; q < 5; ++q) {
-    const A* hq = &h[q * (H + 2) * W];
-    A* out = outs[q]->data();
-    for (int64_t i = 0; i < H; ++i)
-      for (int64_t j = 0; j < W; ++j)
-        out[i * W + j] = (hq[i * W + j] + hq[(i + 1) * W + j] + hq[(i + 2) * W + j]) * ninth;
+  row_sums(0);
+  row_sums(1);
+  for (int64_t i = 0; i < H; ++i) {
+    row_sums(i + 2);
+    const A* h0 = &s.ring[(i % 3) * 5 * W];
+    const A* h1 = &s.ring[((i + 1) % 3) * 5 * W];
+    const A* h2 = &s.ring[((i + 2) % 3) * 5 * W];
+    A* m = s.means.data();
+    for (int64_t q = 0; q < 5 * W; ++q) m[q] = (h0[q] + h1[q] + h2[q]) * ninth;
+    row_fn(i, static_cast<const A*>(m));
   }
 }
 
@@ -132,25 +146,34 @@ at::Tensor structural_cost(const at::Tensor& image_in, const at::Tensor& synthes
     using A = double;   // as the backward (see there)
     const A l1_weight = 1 - beta, ssim_weight = beta;
     at::parallel_for(0, B * C, 1, [&](int64_t begin, int64_t end) {
-      WindowStats<A> s;
+      StatsScratch<A> s;
       for (int64_t plane = begin; plane < end; ++plane) {
         const int64_t offset = plane * H * W;
-        window_stats(xp + offset, yp + offset, H, W, s);
-        for (int64_t p = 0; p < H * W; ++p) {
-          const A ssim = ssim_of(s.mx[p], s.my[p], s.xx[p], s.yy[p], s.xy[p]).value;
-          cp[offset + p] = T(l1_weight * std::abs(A(xp[offset + p]) - A(yp[offset + p])) +
-                             ssim_weight * clamp01((A(1) - ssim) / 2));
-        }
+        const T* xs = xp + offset;
+        const T* ys = yp + offset;
+        for_each_stats_row(xs, ys, H, W, s, [&](int64_t i, const A* m) {
+          for (int64_t j = 0; j < W; ++j) {
+            const int64_t p = i * W + j;
+            const A ssim = ssim_of(m[j], m[W + j], m[2 * W + j], m[3 * W + j], m[4 * W + j]).value;
+            cp[offset + p] = T(l1_weight * std::abs(A(xs[p]) - A(ys[p])) +
+                               ssim_weight * clamp01((A(1) - ssim) / 2));
+          }
+        });
       }
     });
     // Mean over channels, in channel order.
     T* op = out.data_ptr<T>();
-    at::parallel_for(0, B * H * W, 4096, [&](int64_t begin, int64_t end) {
-      for (int64_t k = begin; k < end; ++k) {
-        const int64_t b = k / (H * W), p = k % (H * W);
-        T sum = 0;
-        for (int64_t c = 0; c < C; ++c) sum += cp[(b * C + c) * H * W + p];
-        op[k] = sum / T(C);
+    const int64_t n = H * W;
+    at::parallel_for(0, B * n, 4096, [&](int64_t begin, int64_t end) {
+      for (int64_t k = begin; k < end;) {
+        const int64_t b = k / n, stop = std::min(end, (b + 1) * n);   // one division per run
+        const T* base = cp + b * C * n;
+        for (; k < stop; ++k) {
+          const int64_t p = k - b * n;
+          T sum = 0;
+          for (int64_t c = 0; c < C; ++c) sum += base[c * n + p];
+          op[k] = sum / T(C);
+        }
       }
     });
   });
@@ -232,7 +255,7 @@ std::tuple<at::Tensor, at::Tensor> structural_cost_backward(
     const A l1_weight = (1 - beta) / C, ssim_weight = -beta / (2 * C);
     const A ninth = A(1) / A(9);
     at::parallel_for(0, B * C, 1, [&](int64_t begin, int64_t end) {
-      WindowStats<A> s;
+      StatsScratch<A> s;
       const int64_t n = H * W;
       // Per window: dS/dmean_x, dS/dmean_y, dS/d(second moment) (the same for x^2 and y^2),
       // dS/d(cross moment), each times the window's output gradient and 1/9.
@@ -243,24 +266,26 @@ std::tuple<at::Tensor, at::Tensor> structural_cost_backward(
         const T* xs = xp + offset;
         const T* ys = yp + offset;
         const T* g = gp + b * n;
-        window_stats(xs, ys, H, W, s);
-        for (int64_t p = 0; p < n; ++p) {
-          const A mx = s.mx[p], my = s.my[p];
-          const Ssim<A> w = ssim_of(mx, my, s.xx[p], s.yy[p], s.xy[p]);
-          // The clamp of (1 - SSIM) / 2 passes the gradient on [0, 1] (as torch.clamp), nothing
-          // elsewhere or at NaN.
-          const A dissimilarity = (A(1) - w.value) / 2;
-          if (!(dissimilarity >= A(0) && dissimilarity <= A(1))) {
-            dmx[p] = dmy[p] = dsq[p] = dxy[p] = A(0);
-            continue;
+        for_each_stats_row(xs, ys, H, W, s, [&](int64_t i, const A* m) {
+          for (int64_t j = 0; j < W; ++j) {
+            const int64_t p = i * W + j;
+            const A mx = m[j], my = m[W + j];
+            const Ssim<A> w = ssim_of(mx, my, m[2 * W + j], m[3 * W + j], m[4 * W + j]);
+            // The clamp of (1 - SSIM) / 2 passes the gradient on [0, 1] (as torch.clamp), nothing
+            // elsewhere or at NaN.
+            const A dissimilarity = (A(1) - w.value) / 2;
+            if (!(dissimilarity >= A(0) && dissimilarity <= A(1))) {
+              dmx[p] = dmy[p] = dsq[p] = dxy[p] = A(0);
+              continue;
+            }
+            const A scale = A(g[p]) * ssim_weight * ninth / (w.d1 * w.d2);
+            const A dn = w.n2 - w.n1, dd = w.d2 - w.d1;
+            dmx[p] = scale * 2 * (my * dn - w.value * mx * dd);
+            dmy[p] = scale * 2 * (mx * dn - w.value * my * dd);
+            dsq[p] = scale * 2 * (-w.value * w.d1);   // d/dx_q of x_q^2 is 2 x_q
+            dxy[p] = scale * 2 * w.n1;
           }
-          const A scale = A(g[p]) * ssim_weight * ninth / (w.d1 * w.d2);
-          const A dn = w.n2 - w.n1, dd = w.d2 - w.d1;
-          dmx[p] = scale * 2 * (my * dn - w.value * mx * dd);
-          dmy[p] = scale * 2 * (mx * dn - w.value * my * dd);
-          dsq[p] = scale * 2 * (-w.value * w.d1);   // d/dx_q of x_q^2 is 2 x_q
-          dxy[p] = scale * 2 * w.n1;
-        }
+        });
         // Sum over the windows holding each padded pixel, fold onto the plane.
         const std::pair<std::vector<A>*, std::vector<A>*> parts[4] = {
             {&dmx, &f_mx}, {&dmy, &f_my}, {&dsq, &f_sq}, {&dxy, &f_xy}};
