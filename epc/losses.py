@@ -37,10 +37,11 @@ EPS = 1e-7
 
 
 def structural_cost(image: torch.Tensor, synthesized: torch.Tensor, beta: float = BETA) -> torch.Tensor:
-    """s(I, I^) = (1 - beta) |I - I^| + beta (1 - SSIM(I, I^)) / 2, mean over channels: (B, 1, H, W).
-    SSIM over 3x3 windows (reflection padding, C1 = 0.01^2, C2 = 0.03^2, clamped to [0, 1]); one C++
-    operator, epc_ops.structural_cost: forward+backward 2.6-5.8x monodepth2's PyTorch SSIM, and
-    accurate to float32 rounding where that formula is not (docs/operators.md, "Accuracy" and "Benchmark")."""
+    """s(I, I^) = (1 - beta) |I - I^| + beta clamp((1 - SSIM(I, I^)) / 2, 0, 1), mean over channels:
+    (B, 1, H, W). SSIM over 3x3 windows (reflection padding, C1 = 0.01^2, C2 = 0.03^2); the clamp is
+    monodepth2's and UnDepthflow's (the paper has none). One C++ operator, epc_ops.structural_cost:
+    forward+backward 5-6x monodepth2's PyTorch SSIM, and accurate to float32 rounding where that
+    formula is not (docs/operators.md, "Accuracy" and "Benchmark")."""
     return epc_ops.structural_cost(image, synthesized, beta)
 
 
