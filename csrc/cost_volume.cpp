@@ -1,4 +1,4 @@
-// PWC cost volume (ops.md section 3):
+// PWC cost volume (docs/operators.md, "cost_volume"):
 //   out[b, (dy+d)(2d+1) + (dx+d), i, j] = (1/C) sum_c f1[b,c,i,j] f2[b,c,i+dy,j+dx]
 // zero where (i+dy, j+dx) is outside.
 //

@@ -1,4 +1,4 @@
-// HMP projection (ops.md section 4): the rigid flow and projected depth of a
+// HMP projection (docs/operators.md, "rigid_flow"): the rigid flow and projected depth of a
 // depth map moved by T_{t->s}.
 //
 // NOTE on structure. With M = K R K^-1 and k = K t (3x3 and 3-vector per batch

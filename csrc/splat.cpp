@@ -1,4 +1,4 @@
-// Forward splatting (ops.md section 2): every pixel adds its value to the four
+// Forward splatting (docs/operators.md, "splat"): every pixel adds its value to the four
 // pixels around p + flow(p) with bilinear weights.
 #include "bilinear.h"
 

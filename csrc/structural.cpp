@@ -1,4 +1,4 @@
-// Structural matching cost of EPC++ (method.md, "Losses"), per pixel:
+// Structural matching cost of EPC++ (docs/method.md, section 4), per pixel:
 //   s = mean_c [(1 - beta) |x - y| + beta clamp((1 - SSIM(x, y)) / 2, 0, 1)]
 // with SSIM over 3x3 windows of the reflection-padded planes (C1 = 0.01^2,
 // C2 = 0.03^2). The clamp is the one monodepth2 and its predecessors apply: it acts

@@ -1,4 +1,4 @@
-// Bilinear backward warp (ops.md section 1): y = x sampled at p + flow(p).
+// Bilinear backward warp (docs/operators.md, "warp"): y = x sampled at p + flow(p).
 #include "bilinear.h"
 
 namespace epc {

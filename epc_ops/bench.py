@@ -1,6 +1,6 @@
 """Operator benchmark: ``python -m epc_ops.bench [--op NAME ...] [--repeats N] [--portable DIR]``.
 
-For each operator and shape of ops.md it times, in this one process and after warm-up, our
+For each operator and shape of docs/operators.md ("Benchmark") it times, in this one process and after warm-up, our
 C++ kernel, the pure-PyTorch reference and the best existing CPU implementation (for warp:
 grid_sample; for structural_cost: monodepth2's SSIM loss, reflection padding and five 3x3
 average poolings; for the others the reference *is* that implementation: one scatter_add over

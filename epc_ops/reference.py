@@ -1,5 +1,5 @@
 """Pure-PyTorch references of the operators, with the C++ kernels' exact
-semantics (ops.md). They are the ground truth of the tests and the path that
+semantics (docs/operators.md). They are the ground truth of the tests and the path that
 `epc_ops.*` takes for tensors on any device other than the CPU; their
 gradients come from autograd. Arguments are not checked here: the public
 functions in `epc_ops` check them.
@@ -8,8 +8,8 @@ import torch
 import torch.nn.functional as F
 
 MIN_PROJECTED_DEPTH = 1e-3  # SfMLearner's clamp of the projected z (points behind the camera)
-SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2   # SSIM's stabilisers for images in [0, 1] (method.md)
-SSIM_BETA = 0.85   # weight of the SSIM part of the structural matching cost (method.md)
+SSIM_C1, SSIM_C2 = 0.01 ** 2, 0.03 ** 2   # SSIM's stabilisers for images in [0, 1] (docs/method.md, section 4)
+SSIM_BETA = 0.85   # weight of the SSIM part of the structural matching cost (docs/method.md, section 4)
 
 
 def _pixel_grid(H, W, like):

@@ -395,7 +395,7 @@ def test_sceneflow_devkit_demo_reference(tmp_path):
     out = tmp_path / "sf.json"
     assert cli.main(["sceneflow", "--gt", str(gt), "--pred", str(est), "--out", str(out)]) == 0
     r = json.loads(out.read_text())
-    # evaluation.md: D1 0.13623053 (invalid estimates as -1), Fl 0.20687890, n = 111326.
+    # docs/evaluation.md: D1 0.13623053 (invalid estimates as -1), Fl 0.20687890, n = 111326.
     assert round(r["metrics"]["d1_all"], 8) == 0.13623053 and round(r["metrics"]["d2_all"], 8) == 0.13623053
     assert round(r["metrics"]["fl_all"], 8) == 0.20687890
     assert r["counts"]["n_d1_all"] == 111326 and r["counts"]["n_fl_all"] == 111326
