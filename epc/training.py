@@ -368,10 +368,6 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
     curves = test_set is not None and writer_rank and config.data.source == "synthetic"
     base = None   # the baselines, computed once at the first stage end that draws them
 
-    def heldout():
-        return evaluate_networks(Networks(nets, (config.data.height, config.data.width)), test_set,
-                                 config.data.batch_size, config.eval_batches)
-
     global_offset = sum(s.steps for s in config.stages[:stage_index])
     while stage_index < len(config.stages):
         stage = config.stages[stage_index]
@@ -410,7 +406,7 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
             if writer is not None and step % config.image_every == 0:
                 log_pictures(writer, nets, batch, g)
             if curves and curve_due(stage, step, config):
-                add_curve_point(results, writer, stage, g, heldout())
+                add_curve_point(results, writer, stage, g, evaluate_held_out(config, nets, test_set, None, g))
                 stage_networks(nets, stage)   # the evaluation put every network in eval mode
             if step % config.checkpoint_every == 0 and step < stage.steps:
                 checkpoint(stage_index, step, optimizer)
