@@ -90,6 +90,10 @@ class TrainConfig:
     # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see
     # epc.losses.rigid_view_synthesis_without_flow.
     reprojection: str = "min"
+    # Where L_fc teaches OptFlowNet the rigid flow: "occluded" (1 - V, the paper) or
+    # "occluded_or_out_of_view" (also where the rigid match leaves the source); see
+    # epc.losses.flow_consistency_region.
+    fc_region: str = "occluded"
     seed: int = 0
     precision: str = "fp32"
     channels_last: bool = True         # networks and their inputs in channels-last (NHWC) memory format
@@ -349,9 +353,11 @@ def validate(config: TrainConfig) -> TrainConfig:
             raise ValueError(f"config: model.{name} must be a finite number > 0, got {getattr(m, name)}")
     if not (math.isfinite(m.min_disp) and m.min_disp >= 0):
         raise ValueError(f"config: model.min_disp must be a finite number >= 0, got {m.min_disp}")
-    from .losses import REPROJECTIONS
+    from .losses import FC_REGIONS, REPROJECTIONS
     if config.reprojection not in REPROJECTIONS:
         raise ValueError(f"config: reprojection must be one of {REPROJECTIONS}, got {config.reprojection!r}")
+    if config.fc_region not in FC_REGIONS:
+        raise ValueError(f"config: fc_region must be one of {FC_REGIONS}, got {config.fc_region!r}")
     if config.precision not in PRECISIONS:
         raise ValueError(f"config: precision must be one of {PRECISIONS}, got {config.precision!r}")
     if not config.stages:

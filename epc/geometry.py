@@ -74,6 +74,15 @@ def pixel_grid(H: int, W: int, like: torch.Tensor) -> torch.Tensor:
     return torch.stack([xs, ys, torch.ones_like(xs)]).unsqueeze(0)
 
 
+def in_view(flow: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W): 1 where p + flow(p) lies inside [0, W-1] x [0, H-1] (the frame the flow points into),
+    else 0; no gradient."""
+    H, W = flow.shape[2:]
+    grid = pixel_grid(H, W, flow)[:, :2] + flow.detach()
+    x, y = grid[:, :1], grid[:, 1:]
+    return ((x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)).to(flow.dtype)
+
+
 def backproject(depth: torch.Tensor, K: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
     """phi(p | D) = D(p) K^-1 h(p): (B, 1, H, W) depth -> (B, 3, H, W) camera points.
 

@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 import epc_ops
 
-from .geometry import invert_transform, scale_intrinsics, stereo_transform
+from .geometry import in_view, invert_transform, scale_intrinsics, stereo_transform
 from .hmp import ParsedMotion, parse_motion
 
 # Named profiler ranges (``python -m epc.bench step`` reports them; next to free when not profiling).
@@ -168,6 +168,51 @@ def needs_source_depth(weights: LossWeights, with_flow: bool) -> bool:
 
 
 REPROJECTIONS = ("min", "inside_mean")
+FC_REGIONS = ("occluded", "occluded_or_out_of_view")
+
+
+def flow_consistency_region(visibility: torch.Tensor, rigid_flow: torch.Tensor, region: str) -> torch.Tensor:
+    """Where L_fc teaches the flow the rigid flow: "occluded" = 1 - V (the paper; V from the flow's own
+    backward splat); "occluded_or_out_of_view" = 1 - V * [p_st inside the source]: the pixels the
+    rigid flow carries out of the source too. An untrained flow (near zero) splats onto almost every
+    pixel, so its V marks few of them occluded (default run after stage 2: 7% of the pixels against
+    24% in the ground truth, 68% of which leave the view), and the paper's region starts nearly empty."""
+    if region == "occluded":
+        return 1 - visibility
+    if region == "occluded_or_out_of_view":
+        return 1 - visibility * in_view(rigid_flow)
+    raise ValueError(f"fc_region must be one of {FC_REGIONS}, got {region!r}")
+
+
+def grouped_masked_mean(value: torch.Tensor, mask: torch.Tensor, groups: int) -> torch.Tensor:
+    """The sum over `groups` equal chunks of the batch of each chunk's masked_mean: the batched form
+    of one masked_mean per chunk (each normalised by its own mask sum)."""
+    num = (mask * value).reshape(groups, -1).sum(1)
+    return (num / (mask.reshape(groups, -1).sum(1) + EPS)).sum()
+
+
+def flow_photometric_terms(I_t: torch.Tensor, sources: Sequence[torch.Tensor], flows_ts: Sequence[torch.Tensor],
+                           flows_st: Sequence[torch.Tensor], with_fvs: bool = True, with_fs: bool = True
+                           ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """(L_vs(F), L_s(F), [V_t per source]) of one scale, both directions of every source summed: each
+    flow warps the other frame onto its own, masked by its own frame's visibility (the splat of the
+    reverse flow). Every flow of the scale goes through one operator call per step (the batch holds
+    the 2 x sources pairs), which at small sizes is most of the speed (numbers as separate calls)."""
+    S, B = len(sources), I_t.shape[0]
+    zero = I_t.new_zeros(())
+    flows = torch.cat([*flows_ts, *flows_st])           # starting at t, .., t, s_1, .., s_S
+    images = torch.cat([I_t] * S + list(sources))       # the frame each flow starts at
+    fvs = fs = zero
+    with scope("loss.fvs"):
+        visibility = epc_ops.visibility(torch.cat([*flows_st, *flows_ts]))
+        if with_fvs:
+            others = torch.cat(list(sources) + [I_t] * S)
+            cost = structural_cost(images, epc_ops.warp(others, flows)[0])
+            fvs = grouped_masked_mean(cost, visibility, 2 * S)
+    if with_fs:
+        with scope("loss.fs"):   # the batch mean of equal groups is the mean of the group means
+            fs = 2 * S * flow_smoothness(flows, images)
+    return fvs, fs, list(visibility[:S * B].split(B))
 
 
 def rigid_view_synthesis_without_flow(image: torch.Tensor, sources: Sequence[torch.Tensor], depth: torch.Tensor,
@@ -204,7 +249,7 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
                    flows_st: Sequence[Sequence[torch.Tensor]] | None,
                    poses_ts: Sequence[torch.Tensor], K: torch.Tensor, weights: LossWeights,
                    alpha_s: float = 0.0, stereo: tuple[torch.Tensor, float | torch.Tensor] | None = None,
-                   reprojection: str = "inside_mean") -> tuple[torch.Tensor, LossTerms]:
+                   reprojection: str = "inside_mean", fc_region: str = "occluded") -> tuple[torch.Tensor, LossTerms]:
     """All loss terms of one batch of snippets, and the weighted total (docs/method.md, section 4).
 
     Args:
@@ -223,6 +268,7 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
             a (B,) tensor of each sample's signed baseline (see :func:`epc.geometry.stereo_transform`).
         reprojection: how L_vs(D) combines the sources where no flow exists (stage 1), see
             :func:`rigid_view_synthesis_without_flow`.
+        fc_region: where L_fc applies, see :func:`flow_consistency_region`.
 
     Returns:
         (total, LossTerms). The total is
@@ -262,21 +308,16 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
                     terms["dvs"] = rigid_view_synthesis_without_flow(I_t, [p[l] for p in source_pyramids], depth_t,
                                                                      K_l, poses_ts, reprojection)
         else:
+            visibilities = [None] * len(sources)   # the target's visibility in each source, once computed
+            if need["fvs"] or need["fs"]:
+                fvs, fs, visibilities = flow_photometric_terms(I_t, [p[l] for p in source_pyramids],
+                                                               [f[l] for f in flows_ts], [f[l] for f in flows_st],
+                                                               need["fvs"], need["fs"])
+                terms["fvs"], terms["fs"] = fvs, 2 ** l * fs
             for s, I_s_pyr in enumerate(source_pyramids):
                 I_s = I_s_pyr[l]
                 F_ts, F_st = flows_ts[s][l], flows_st[s][l]
-                V_t = None     # the target's visibility in this source, once computed
-                if need["fvs"] or need["fs"]:
-                    # Both flow directions are trained: each warps the other frame onto its own.
-                    with scope("loss.fvs"):
-                        V_t, V_s = epc_ops.visibility(F_st), epc_ops.visibility(F_ts)
-                        if need["fvs"]:
-                            terms["fvs"] = terms["fvs"] + view_synthesis_loss(I_t, epc_ops.warp(I_s, F_ts)[0], V_t) \
-                                + view_synthesis_loss(I_s, epc_ops.warp(I_t, F_st)[0], V_s)
-                    if need["fs"]:
-                        with scope("loss.fs"):
-                            terms["fs"] = terms["fs"] + 2 ** l * (flow_smoothness(F_ts, I_t)
-                                                                  + flow_smoothness(F_st, I_s))
+                V_t = visibilities[s]
                 if not need_depth:
                     continue
                 if not full_hmp:
@@ -286,7 +327,8 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
                             with torch.no_grad():
                                 rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
                             V_t = epc_ops.visibility(F_st) if V_t is None else V_t
-                            terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, rigid), 1 - V_t)
+                            terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, rigid),
+                                                                    flow_consistency_region(V_t, rigid, fc_region))
                     continue
                 depth_s = 1 / disp_sources[s][l][:, :1]
                 # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.
@@ -305,8 +347,9 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
                         terms["mc"] = terms["mc"] + masked_mean(flow_difference(F_ts.detach(), parsed.rigid_flow),
                                                                 rigid_mask)
                     if need["fc"]:
-                        terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, parsed.rigid_flow.detach()),
-                                                                1 - parsed.visibility)
+                        rigid = parsed.rigid_flow.detach()
+                        terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, rigid), flow_consistency_region(
+                            parsed.visibility, rigid, fc_region))
         if stereo is not None and (need["cvs"] or need["cs"] or need["lr"]):
             with scope("loss.stereo"):
                 for name, value in stereo_terms(I_t, right_pyramid[l], disp_target[l], K_l, stereo[1]).items():

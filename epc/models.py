@@ -193,7 +193,8 @@ class OptFlowNet(nn.Module):
     forward(image1, image2) -> list of 4 flows F_{1->2} (B, 2, H/2^s, W/2^s) in
     pixels of that scale, finest first: levels 2..5 upsampled by 4.
     ``forward(image1, image2, both_directions=True)`` (or ``forward_both``)
-    returns (F_{1->2}, F_{2->1}) sharing the two feature pyramids.
+    returns (F_{1->2}, F_{2->1}) sharing the two feature pyramids; image2 may
+    be a list of images (a target's sources).
     """
 
     PYRAMID = [16, 32, 64, 96, 128, 196]
@@ -254,15 +255,24 @@ class OptFlowNet(nn.Module):
         H, W = size
         return [resize_flow(flows[level], (H >> s, W >> s)) for s, level in enumerate((2, 3, 4, 5))]
 
-    def forward(self, image1: torch.Tensor, image2: torch.Tensor, both_directions: bool = False
+    def forward(self, image1: torch.Tensor, image2: torch.Tensor | Sequence[torch.Tensor], both_directions: bool = False
                 ) -> list[torch.Tensor] | tuple[list[torch.Tensor], list[torch.Tensor]]:
-        f1, f2 = self.features(image1), self.features(image2)
-        size = image1.shape[2:]
-        if both_directions:
-            return self.decode(f1, f2, size), self.decode(f2, f1, size)
-        return self.decode(f1, f2, size)
+        """image2 may be a list of S images (a target's sources): the flows to each, along the batch
+        ((S*B, 2, h, w), in the order of the list). One pyramid pass over all images and one decoder
+        pass over every pair and direction: the same numbers as separate calls in a fraction of the
+        layer calls (at the default run's size a step is bound by the number of small operations)."""
+        others = [image2] if isinstance(image2, torch.Tensor) else list(image2)
+        B, S = image1.shape[0], len(others)
+        feats = self.features(torch.cat([image1, *others]))
+        if not both_directions:
+            return self.decode([torch.cat([f[:B]] * S) for f in feats], [f[B:] for f in feats], image1.shape[2:])
+        first = [torch.cat([f[:B]] * S + [f[B:]]) for f in feats]     # (1, .., 1, 2_1, .., 2_S)
+        second = [torch.cat([f[B:]] + [f[:B]] * S) for f in feats]    # (2_1, .., 2_S, 1, .., 1)
+        flows = self.decode(first, second, image1.shape[2:])
+        return [f[:S * B] for f in flows], [f[S * B:] for f in flows]
 
-    def forward_both(self, image1: torch.Tensor, image2: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    def forward_both(self, image1: torch.Tensor, image2: torch.Tensor | Sequence[torch.Tensor]
+                     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         return self(image1, image2, both_directions=True)
 
 

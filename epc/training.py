@@ -108,8 +108,8 @@ def flow_outputs(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.T
     target, sources = batch["target"], batch["sources"]
     B = target.shape[0]
     with torch.set_grad_enabled(stage.train == "flow"), _autocast(config):
-        forward, backward = nets["flow"](_layout(torch.cat([target, target]), config),
-                                         _layout(torch.cat([sources[:, 0], sources[:, 1]]), config), both_directions=True)
+        forward, backward = nets["flow"](_layout(target, config), [_layout(sources[:, k], config) for k in range(2)],
+                                         both_directions=True)
     forward, backward = [f.float() for f in forward], [f.float() for f in backward]
     return [[f[:B] for f in forward], [f[B:] for f in forward]], [[f[:B] for f in backward], [f[B:] for f in backward]]
 
@@ -122,7 +122,8 @@ def stage_losses(batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig, 
     stereo = (batch["target_right"], batch["baseline"]) if config.data.stereo and stage.train == "depth_motion" else None
     sources = batch["sources"]
     return snippet_losses(batch["target"], [sources[:, 0], sources[:, 1]], disp_t, disp_s, flows_ts, flows_st, poses,
-                          batch["K"], weights, stage.alpha_s, stereo=stereo, reprojection=config.reprojection)
+                          batch["K"], weights, stage.alpha_s, stereo=stereo, reprojection=config.reprojection,
+                          fc_region=config.fc_region)
 
 
 def forward_losses(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig

@@ -37,7 +37,7 @@ def test_kitti_mono_preset():
     assert _table(c.stages) == _table(cfg.algorithm1(180_000, 100_000, 10_000, 30_000))
     assert (c.data.source, c.data.height, c.data.width, c.data.batch_size, c.data.stereo) == ("kitti", 256, 832, 4, False)
     assert (c.model.depth_width, c.model.motion_width, c.model.flow_width) == (1.0, 1.0, 1.0)
-    assert c.reprojection == "inside_mean" and c.stereo_weights == [4.0, 10.0, 1.0]
+    assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.stereo_weights == [4.0, 10.0, 1.0]
 
 
 def test_kitti_stereo_preset():
@@ -51,7 +51,7 @@ def test_kitti_stereo_preset():
     assert _table(c.stages) == expected
     assert (c.data.source, c.data.height, c.data.width, c.data.batch_size, c.data.stereo) == ("kitti", 256, 832, 4, True)
     assert (c.model.depth_width, c.model.motion_width, c.model.flow_width) == (1.0, 1.0, 1.0)
-    assert c.reprojection == "inside_mean" and c.stereo_weights == [4.0, 10.0, 1.0]
+    assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.stereo_weights == [4.0, 10.0, 1.0]
 
 
 def test_default_preset_as_configured():

@@ -252,3 +252,69 @@ def test_pyramid_is_area_interpolation(size):
     for s, level in enumerate(losses._pyramid(image, 4)):
         expected = image if s == 0 else torch.nn.functional.interpolate(image, size=(H >> s, W >> s), mode="area")
         torch.testing.assert_close(level, expected, rtol=0, atol=1e-6)
+
+
+def test_batched_flow_terms_equal_one_call_per_source_and_direction():
+    # The flow stage's photometric terms run every flow of a scale through one operator call; the
+    # numbers must be those of the per-pair formula: each direction masked by its own frame's visibility,
+    # each masked mean normalised by its own mask, the smoothness summed over pairs.
+    torch.manual_seed(3)
+    B, H, W = 2, 16, 24
+    I_t = torch.rand(B, 3, H, W)
+    sources = [torch.rand(B, 3, H, W) for _ in range(2)]
+    f_ts = [(4 * torch.randn(B, 2, H, W)).requires_grad_() for _ in range(2)]
+    f_st = [(4 * torch.randn(B, 2, H, W)).requires_grad_() for _ in range(2)]
+    fvs, fs, vis = losses.flow_photometric_terms(I_t, sources, f_ts, f_st)
+    expect_fvs = expect_fs = 0
+    for I_s, a, b in zip(sources, f_ts, f_st):
+        V_t, V_s = epc_ops.visibility(b), epc_ops.visibility(a)
+        expect_fvs = expect_fvs + losses.view_synthesis_loss(I_t, epc_ops.warp(I_s, a)[0], V_t) \
+            + losses.view_synthesis_loss(I_s, epc_ops.warp(I_t, b)[0], V_s)
+        expect_fs = expect_fs + losses.flow_smoothness(a, I_t) + losses.flow_smoothness(b, I_s)
+    torch.testing.assert_close(fvs, expect_fvs)
+    torch.testing.assert_close(fs, expect_fs)
+    for V, b in zip(vis, f_st):
+        torch.testing.assert_close(V, epc_ops.visibility(b))
+    grads = torch.autograd.grad(fvs + fs, f_ts + f_st)
+    expect = torch.autograd.grad(expect_fvs + expect_fs, f_ts + f_st)
+    for g, e in zip(grads, expect):
+        torch.testing.assert_close(g, e)
+    # a wrong normalisation (one mask sum over the whole batch) gives another number here
+    assert not torch.allclose(fvs, 4 * losses.masked_mean(
+        losses.structural_cost(torch.cat([I_t, I_t, *sources]),
+                               epc_ops.warp(torch.cat([*sources, I_t, I_t]), torch.cat(f_ts + f_st))[0]),
+        epc_ops.visibility(torch.cat(f_st + f_ts))))
+
+
+def test_optflownet_with_a_list_of_sources_equals_one_call_per_source():
+    torch.manual_seed(0)
+    net = OptFlowNet(width=0.25).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    t, a, b = (torch.rand(2, 3, 64, 96) for _ in range(3))
+    with torch.no_grad():
+        forward, backward = net(t, [a, b], both_directions=True)
+        one_way = net(t, [a, b])
+        for s in range(4):
+            torch.testing.assert_close(forward[s], torch.cat([net(t, a)[s], net(t, b)[s]]))
+            torch.testing.assert_close(backward[s], torch.cat([net(a, t)[s], net(b, t)[s]]))
+            torch.testing.assert_close(one_way[s], forward[s])
+
+
+def test_flow_consistency_region_adds_the_pixels_the_rigid_flow_carries_out_of_view():
+    H, W = 4, 5
+    visibility = torch.ones(1, 1, H, W)
+    visibility[0, 0, 1, 2] = 0.25                       # partly occluded inside the view
+    rigid = torch.zeros(1, 2, H, W)
+    rigid[:, 0] = -1.5                                  # every pixel moves 1.5 px left: columns 0 and 1 leave
+    paper = losses.flow_consistency_region(visibility, rigid, "occluded")
+    wider = losses.flow_consistency_region(visibility, rigid, "occluded_or_out_of_view")
+    expect_paper = torch.zeros(1, 1, H, W)
+    expect_paper[0, 0, 1, 2] = 0.75
+    torch.testing.assert_close(paper, expect_paper)
+    expect_wider = expect_paper.clone()
+    expect_wider[0, 0, :, :2] = 1.0                     # x + u = -1.5, -0.5 < 0; column 2 lands on 0.5
+    torch.testing.assert_close(wider, expect_wider)
+    with pytest.raises(ValueError, match="fc_region"):
+        losses.flow_consistency_region(visibility, rigid, "everywhere")

@@ -186,6 +186,7 @@ def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
     ("stages.4_flow.steps=1", "no stage '4_flow'"),
     ("precision=fp16", "precision must be one of"),
     ("reprojection=average", "reprojection must be one of"),
+    ("fc_region=everywhere", "fc_region must be one of"),
     ("model.flow_width=0", "model.flow_width must be a finite number > 0"),
     ("image_every=0", "image_every must be >= 1"),
     ("data.stereo=yes", "data.stereo must be true or false"),
