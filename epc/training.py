@@ -380,7 +380,7 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
         if optimizer_state is not None:
             optimizer.load_state_dict(optimizer_state)
             optimizer_state = None
-        bar = ProgressBar(stage.name, stage.steps, "it", progress and writer_rank)
+        bar = ProgressBar(stage.name, stage.steps, "it", progress and writer_rank, initial=step)
         skipped = 0
         while step < stage.steps:
             batch = collate(train_set, batch_indices(step, config.data.batch_size, len(train_set), config.seed,
