@@ -49,3 +49,30 @@ def test_the_distribution_declares_its_command_lines_and_version():
     assert dist.version == epc.__version__
     assert "License :: OSI Approved :: MIT License" in dist.metadata.get_all("Classifier")
     assert dist.metadata["Requires-Python"] == ">=3.10"
+
+
+def test_torch_is_pinned_for_the_build_and_a_tested_range_at_run_time():
+    # The set-up installs the pinned wheel and builds against it; the installed package accepts the
+    # same minor release only (the extension's C++ ABI is that of the torch it was compiled against).
+    import os
+
+    import pytest
+    from packaging.requirements import Requirement
+
+    tomllib = pytest.importorskip("tomllib")   # Python 3.11+
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "pyproject.toml"), "rb") as f:
+        project = tomllib.load(f)
+    with open(os.path.join(root, "requirements.txt")) as f:
+        pinned = [line.strip() for line in f if line.startswith("torch")]
+
+    def torch_spec(requirements):
+        return [str(Requirement(r).specifier) for r in requirements if Requirement(r).name == "torch"]
+
+    assert pinned == ["torch==2.13.0"]
+    assert torch_spec(project["build-system"]["requires"]) == ["==2.13.0"]
+    (runtime,) = torch_spec(project["project"]["dependencies"])
+    assert sorted(runtime.split(",")) == ["<2.14", ">=2.13"]
+    assert Requirement(f"torch{runtime}").specifier.contains(torch.__version__.split("+")[0])
+    assert "tqdm" in project["project"]["dependencies"]
