@@ -1,8 +1,9 @@
-"""Command line of the benchmarks: `python -m epc.eval TASK --gt DIR --pred DIR [--out result.json]`.
+"""Command line of the benchmarks: `python -m epc.eval TASK --gt DIR --pred DIR [--json result.json]`.
 
 Tasks: depth, flow, odometry, segmentation, sceneflow, make3d (folders of predictions in the standard
-file formats, scored by epc.metrics) and synthetic. Each prints a table and, with --out, writes a
-JSON holding the metrics, the protocol variant that ran and the numbers of frames / pixels counted.
+file formats, scored by epc.metrics) and synthetic. Each prints a table and, with --json FILE, writes
+a JSON holding the metrics, the protocol variant that ran and the numbers of frames / pixels counted
+(--out FILE, its former name, still works with a warning).
 Run `python -m epc.eval TASK -h` for the layouts each task expects.
 
 `synthetic --checkpoint RUN_DIR` runs a trained epc.train run on the held-out synthetic worlds of
@@ -10,8 +11,8 @@ its configuration. Every other task (flow: kitti2015, kitti2012, sintel) takes -
 instead of --pred: the networks of the run (eval mode, no gradient) run on
 the benchmark's frames at the run's network size (data.height x data.width, or --size HxW) and the
 predictions are scored by the same code as --pred (epc.protocols); "protocol" says so. For depth,
---gt is the KITTI raw root (frames of --split-file, default the shipped Eigen test list, GT from the
-Velodyne scans); for odometry the KITTI odometry root (sequences/, poses/); for flow, segmentation
+--data-root is the KITTI raw root (frames of --split-file, default the shipped Eigen test list, GT
+from the Velodyne scans; --gt is accepted for it too); for odometry the KITTI odometry root (sequences/, poses/); for flow, segmentation
 and sceneflow the benchmark folder (KITTI: training/ with image_2/, calib_cam_to_cam/; Sintel:
 training/); for make3d the Make3D root (Test134/img-*.jpg, Gridlaserdata/*.mat; needs scipy; the
 network sees the 2:1 centre crop). Not available yet: --checkpoint with flow --benchmark middlebury.
@@ -25,7 +26,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from . import metrics as ev
-from .protocols.benchmarks import CHECKPOINT_TASKS, NOT_AVAILABLE, TASKS
+from .protocols.benchmarks import CHECKPOINT_TASKS, NOT_AVAILABLE, TASKS, kitti_raw_root
 from .protocols.files import EvalInputError
 from .runs import load_networks, parse_size
 
@@ -54,11 +55,11 @@ def _finish(args, result):
         print_table(f"sequence {name}", sorted(m.items()), counts=False)
     print_table("protocol", sorted((k, str(v)) for k, v in result["protocol"].items()))
     print_table("counted", sorted(result["counts"].items()), counts=True)
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
             json.dump(result, f, indent=2, allow_nan=True)
-        print(f"wrote {args.out}")
+        print(f"wrote {args.json}")
     return result
 
 
@@ -69,12 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     def add(name, help_, gt_help, pred_help):
         s = sub.add_parser(name, help=help_, description=help_)
-        s.add_argument("--gt", required=name != "synthetic", help=gt_help)
+        s.add_argument("--gt", required=name not in ("synthetic", "depth"), help=gt_help)
         s.add_argument("--pred", help=pred_help)
         s.add_argument("--checkpoint", help="synthetic: an epc.train run directory" if name == "synthetic"
                        else "an epc.train run directory (or checkpoint.pt): run its networks on the benchmark "
                        "instead of --pred" + ("" if name in CHECKPOINT_TASKS else f" ({NOT_AVAILABLE})"))
-        s.add_argument("--out", help="write the result as JSON to this path")
+        s.add_argument("--json", metavar="FILE", help="write the result as JSON to FILE")
+        s.add_argument("--out", dest="old_json", metavar="FILE", help=argparse.SUPPRESS)   # --json's former name
         if name != "synthetic":
             s.add_argument("--size", metavar="HxW", help="--checkpoint: network input size, multiples of 8 "
                            "(default the run's data.height x data.width)")
@@ -83,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = add("depth", "KITTI Eigen depth (per image, then mean; SfMLearner / monodepth2 protocol)",
             "folder of GT depth maps (.png uint16 = metres * 256, 0 = none; or .npy metres), or monodepth2's "
-            "gt_depths.npz / a .npy stack (N, H, W)",
+            "gt_depths.npz / a .npy stack (N, H, W); with --checkpoint the KITTI raw root, as --data-root",
             "folder of .npy predictions named like the GT files (relative path, .npy), or one .npy/.npz stack "
             "(N, h, w) in the GT order")
     s.add_argument("--pred-kind", choices=("depth", "disparity"), default="depth",
@@ -96,8 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-median-scaling", action="store_true", help="stereo / metric: no per-image median scaling")
     s.add_argument("--gt-cache", default="~/.cache/epc/kitti_depth_gt",
                    help="--checkpoint: where the velodyne GT depth maps are cached (empty string: no cache)")
+    s.add_argument("--data-root", metavar="KITTI_RAW", help="--checkpoint: the KITTI raw root "
+                   "(DATE/calib_cam_to_cam.txt, calib_velo_to_cam.txt, DATE/DRIVE_sync/image_02/data/*.png, "
+                   "velodyne_points/data/*.bin; --gt is accepted for it too)")
     s.add_argument("--split-file", help="--checkpoint: KITTI raw frame list (default the shipped "
-                   "eigen/test_files.txt, 697 frames); --gt is then the KITTI raw root")
+                   "eigen/test_files.txt, 697 frames) under --data-root")
 
     s = add("flow", "optical flow: KITTI 2012/2015 (noc/occ/all, Fl pooled and per image), Sintel, Middlebury",
             "GT folder: KITTI flow_occ/, flow_noc/, obj_map/ (*.png); Sintel flow/**/*.flo + occlusions/ "
@@ -146,7 +151,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.old_json:
+        if args.json:
+            print(f"epc.eval {args.task}: error: give --json FILE (or its former name --out), not both", file=sys.stderr)
+            return 2
+        print("epc.eval: warning: --out FILE is deprecated, use --json FILE", file=sys.stderr)
+        args.json = args.old_json
     try:
+        if args.task == "depth":
+            args.gt = kitti_raw_root(args)
         if args.task != "synthetic":
             if args.checkpoint and args.pred:
                 raise EvalInputError("give --pred or --checkpoint, not both")

@@ -1,10 +1,14 @@
-"""``python -m epc.export RUN --out FILE_OR_DIR``: a trained run's three networks and its
-configuration as a file of plain tensors and a JSON string, which ``torch.load(path,
+"""``python -m epc.export RUN --out DIR``: a trained run's three networks and its configuration as
+DIR/weights.pt, a file of plain tensors and a JSON string, which ``torch.load(path,
 weights_only=True)`` reads without running pickled code (a checkpoint.pt also holds the optimizer
 and random states and needs weights_only=False).
 
-    python -m epc.export runs/default --out my_weights.pt
-    python -c "import epc; config, nets = epc.load_weights('my_weights.pt')"
+    python -m epc.export runs/default --out my_weights/          # my_weights/weights.pt
+    python -m epc.export runs/default --out my_weights.pt        # a file name ending in .pt: that file
+    python -c "import epc; config, nets = epc.load_weights('my_weights/weights.pt')"
+
+--out is a directory, as in epc.train and epc.predict (created; default RUN); a path ending in .pt
+names the file itself.
 """
 import argparse
 import os
@@ -17,18 +21,22 @@ from .runs import WEIGHTS, load_run, save_weights
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", metavar="RUN", help="a run directory of epc.train or its checkpoint.pt")
-    parser.add_argument("--out", help=f"the file to write, or a directory (then DIR/{WEIGHTS}); default RUN/{WEIGHTS}")
+    parser.add_argument("--out", metavar="DIR", help=f"the directory to write {WEIGHTS} into (created; default "
+                        "RUN), or a file path ending in .pt")
     args = parser.parse_args(argv)
     try:
         config, nets = load_run(args.run)
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     out = args.out or (args.run if os.path.isdir(args.run) else os.path.dirname(os.path.abspath(args.run)))
-    if out.endswith(os.sep):
+    if out.endswith(".pt") and not os.path.isdir(out):
+        parent = os.path.dirname(os.path.abspath(out))
+        if not os.path.isdir(parent):
+            parser.error(f"--out {out}: the folder {parent} does not exist")
+    elif os.path.exists(out) and not os.path.isdir(out):
+        parser.error(f"--out {out}: exists and is not a directory (a weights file is named ending in .pt)")
+    else:
         os.makedirs(out, exist_ok=True)
-    parent = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(parent):
-        parser.error(f"--out {out}: the folder {parent} does not exist")
     path = save_weights(config, nets, out)
     count = sum(p.numel() for net in nets.values() for p in net.parameters())
     print(f"epc.export: wrote {path} ({count:,} parameters; networks at {config.data.height}x{config.data.width})")

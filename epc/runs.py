@@ -173,7 +173,7 @@ def load_weights(path: str, size: Sequence[int] | None = None, device: str | tor
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:   # a checkpoint (its random states are refused by weights_only), or no torch file
         raise ValueError(f"{path}: cannot be read as the weights of python -m epc.export ({type(e).__name__}); "
-                         "a run's checkpoint.pt is exported with python -m epc.export RUN --out FILE") from None
+                         "a run's checkpoint.pt is exported with python -m epc.export RUN --out DIR") from None
     if not isinstance(state, dict) or state.get("format") != WEIGHTS_FORMAT:
         raise ValueError(f"{path}: not a weights file of python -m epc.export (no format {WEIGHTS_FORMAT!r})")
     try:

@@ -12,6 +12,7 @@ import torch
 
 from epc import eval as cli
 from epc.data import io
+from epc.protocols import checkpoint as ckpt
 from epc.training import train
 from test_data_loaders import DATE, DRIVE, data
 from test_train import tiny_config
@@ -76,7 +77,7 @@ def kitti2015(tmp_path):
 
 def test_flow_kitti_and_sintel(run_dir, kitti2015, tmp_path, capsys):
     out = tmp_path / "flow.json"
-    code, stdout, err = run(capsys, ["flow", "--gt", str(kitti2015), "--checkpoint", run_dir, "--out", str(out)])
+    code, stdout, err = run(capsys, ["flow", "--gt", str(kitti2015), "--checkpoint", run_dir, "--json", str(out)])
     assert code == 0, err
     assert "fl_all" in stdout and "predictions" in stdout
     r = result(out)
@@ -93,7 +94,7 @@ def test_flow_kitti_and_sintel(run_dir, kitti2015, tmp_path, capsys):
         os.makedirs(base / "occlusions" / "s", exist_ok=True)
         cv2.imwrite(str(base / "occlusions" / "s" / f"frame_{n:04d}.png"), np.eye(24, 48, dtype=np.uint8) * 255)
     code, stdout, err = run(capsys, ["flow", "--benchmark", "sintel", "--gt", str(base), "--checkpoint", run_dir,
-                                     "--size", "32x64", "--out", str(out)])
+                                     "--size", "32x64", "--json", str(out)])
     assert code == 0, err
     r = result(out)
     finite(r["metrics"], ("epe_all", "epe_noc", "epe_occ"))
@@ -103,7 +104,7 @@ def test_flow_kitti_and_sintel(run_dir, kitti2015, tmp_path, capsys):
 def test_segmentation(run_dir, kitti2015, tmp_path, capsys):
     out = tmp_path / "seg.json"
     code, stdout, err = run(capsys, ["segmentation", "--gt", str(kitti2015), "--checkpoint", run_dir,
-                                     "--threshold", "0.5", "--out", str(out)])
+                                     "--threshold", "0.5", "--json", str(out)])
     assert code == 0, err
     assert "miou" in stdout
     r = result(out)
@@ -112,7 +113,7 @@ def test_segmentation(run_dir, kitti2015, tmp_path, capsys):
     assert r["counts"]["images_gt_scaled"] == 2 and "median of disp_occ_0" in r["protocol"]["depth_scale"]
     assert np.sum(r["protocol"]["confusion_matrix"]) == 2 * 40 * 120
     shutil.rmtree(kitti2015 / "disp_occ_0")              # no GT disparity: the network's own scale, said so
-    code, stdout, err = run(capsys, ["segmentation", "--gt", str(kitti2015), "--checkpoint", run_dir, "--out", str(out)])
+    code, stdout, err = run(capsys, ["segmentation", "--gt", str(kitti2015), "--checkpoint", run_dir, "--json", str(out)])
     assert code == 0, err
     r = result(out)
     assert r["counts"]["images_gt_scaled"] == 0 and "network units" in r["protocol"]["depth_scale"]
@@ -121,7 +122,7 @@ def test_segmentation(run_dir, kitti2015, tmp_path, capsys):
 
 def test_sceneflow(run_dir, kitti2015, tmp_path, capsys):
     out = tmp_path / "sf.json"
-    code, stdout, err = run(capsys, ["sceneflow", "--gt", str(kitti2015), "--checkpoint", run_dir, "--out", str(out)])
+    code, stdout, err = run(capsys, ["sceneflow", "--gt", str(kitti2015), "--checkpoint", run_dir, "--json", str(out)])
     assert code == 0, err
     assert "sf_all" in stdout
     r = result(out)
@@ -140,7 +141,7 @@ def test_make3d(run_dir, tmp_path, capsys):
         grid[..., 3] = np.linspace(5, 80, 305)
         scipy_io.savemat(str(root / "Gridlaserdata" / f"depth_sph_corr-{name}.mat"), {"Position3DGrid": grid})
     out = tmp_path / "m3d.json"
-    code, stdout, err = run(capsys, ["make3d", "--gt", str(root), "--checkpoint", run_dir, "--out", str(out)])
+    code, stdout, err = run(capsys, ["make3d", "--gt", str(root), "--checkpoint", run_dir, "--json", str(out)])
     assert code == 0, err
     assert "abs_rel" in stdout
     r = result(out)
@@ -148,7 +149,8 @@ def test_make3d(run_dir, tmp_path, capsys):
     assert r["counts"]["images"] == 2 and r["counts"]["pixels"] == 2 * 21 * (grid[0, :, 3] < 70).sum()   # rows 17..38
 
 
-def test_depth_eigen_from_velodyne(run_dir, tmp_path, capsys):
+@pytest.mark.parametrize("root_flag", ["--data-root", "--gt"])
+def test_depth_eigen_from_velodyne(root_flag, run_dir, tmp_path, capsys, monkeypatch):
     root = tmp_path / "raw"
     os.makedirs(root / DATE)
     for fn in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
@@ -164,8 +166,15 @@ def test_depth_eigen_from_velodyne(run_dir, tmp_path, capsys):
     split = tmp_path / "split.txt"
     split.write_text("".join(f"{DATE}/{DRIVE}/image_02/data/{n:010d}.png\n" for n in (0, 2)))   # edges: repeat
     out = tmp_path / "depth.json"
-    code, stdout, err = run(capsys, ["depth", "--gt", str(root), "--split-file", str(split), "--checkpoint", run_dir,
-                                     "--out", str(out), "--gt-cache", str(tmp_path / "gt_cache")])
+    if root_flag == "--data-root":   # one command: the shipped Eigen test list, here standing for the 697 frames
+        asked = []
+        monkeypatch.setattr(ckpt, "split_path", lambda *name: asked.append(name) or str(split))
+        args = ["depth", "--checkpoint", run_dir, "--data-root", str(root)]
+    else:
+        args = ["depth", "--gt", str(root), "--split-file", str(split), "--checkpoint", run_dir]
+    code, stdout, err = run(capsys, args + ["--json", str(out), "--gt-cache", str(tmp_path / "gt_cache")])
+    if root_flag == "--data-root":
+        assert asked == [("eigen", "test_files.txt")]
     assert code == 0, err
     assert "abs_rel" in stdout
     assert len(list((tmp_path / "gt_cache").glob("*.npz"))) == 2   # velodyne GT generated once, cached
@@ -186,7 +195,7 @@ def test_odometry_chained_poses(run_dir, tmp_path, capsys):
                          io.read_kitti_poses(data("kitti_odometry_poses", "gt_poses", "09.txt"))[:n])
     out = tmp_path / "odo.json"
     code, stdout, err = run(capsys, ["odometry", "--gt", str(root), "--seqs", "09", "--checkpoint", run_dir,
-                                     "--out", str(out)])
+                                     "--json", str(out)])
     assert code == 0, err
     assert "sequence 09" in stdout and "t_err" in stdout
     r = result(out)

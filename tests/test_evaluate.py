@@ -427,7 +427,7 @@ def test_cli_flow_end_to_end_on_devkit_demo(tmp_path):
     shutil.copy(os.path.join(d, "flow_est.png"), tmp_path / "pred" / "000000_10.png")
     out = tmp_path / "result.json"
     proc = subprocess.run([sys.executable, "-m", "epc.eval", "flow", "--gt", str(tmp_path / "gt"),
-                           "--pred", str(tmp_path / "pred"), "--benchmark", "kitti2015", "--out", str(out)],
+                           "--pred", str(tmp_path / "pred"), "--benchmark", "kitti2015", "--json", str(out)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "fl_all" in proc.stdout and "0.20688" in proc.stdout
@@ -457,6 +457,38 @@ def test_cli_errors_name_the_file_and_unavailable_modes(tmp_path, capsys):
     assert "000000_10.png" in capsys.readouterr().err
 
 
+def test_cli_json_and_its_former_name_out(tmp_path, capsys):
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "pred").mkdir()
+    np.save(tmp_path / "gt" / "a.npy", np.full((4, 6), 10.0))
+    np.save(tmp_path / "pred" / "a.npy", np.full((4, 6), 5.0))
+    base = ["depth", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--no-garg-crop"]
+    assert cli.main(base + ["--json", str(tmp_path / "new" / "r.json")]) == 0
+    assert capsys.readouterr().err == ""
+    # --out FILE, the former name, writes the same file with a one-line warning.
+    assert cli.main(base + ["--out", str(tmp_path / "old.json")]) == 0
+    err = capsys.readouterr().err
+    assert err == "epc.eval: warning: --out FILE is deprecated, use --json FILE\n"
+    new, old = (json.loads(p.read_text()) for p in (tmp_path / "new" / "r.json", tmp_path / "old.json"))
+    assert new == old and new["metrics"]["abs_rel"] == pytest.approx(0, abs=1e-12)
+    assert cli.main(base + ["--json", "a.json", "--out", "b.json"]) == 2
+    assert "not both" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["flow", "-h"])
+    assert "--json FILE" in capsys.readouterr().out
+
+
+def test_cli_depth_data_root_goes_with_checkpoint(tmp_path, capsys):
+    assert cli.main(["depth", "--data-root", str(tmp_path), "--pred", str(tmp_path)]) == 2
+    assert "--data-root: the KITTI raw root goes with --checkpoint" in capsys.readouterr().err
+    assert cli.main(["depth", "--data-root", str(tmp_path), "--gt", str(tmp_path), "--checkpoint", "x.pt"]) == 2
+    assert "give --data-root or --gt, not both" in capsys.readouterr().err
+    assert cli.main(["depth", "--pred", str(tmp_path)]) == 2
+    assert "--gt GT is required (with --checkpoint: --data-root KITTI_RAW_ROOT)" in capsys.readouterr().err
+    assert cli.main(["depth", "--data-root", str(tmp_path / "none"), "--checkpoint", "x.pt"]) == 2
+    assert "x.pt: no checkpoint" in capsys.readouterr().err
+
+
 def test_cli_odometry_depth_segmentation_in_process(tmp_path, capsys):
     rd = io()
     # Odometry on a straight synthetic sequence with a 10 % scale error; "scale" alignment removes it.
@@ -466,7 +498,7 @@ def test_cli_odometry_depth_segmentation_in_process(tmp_path, capsys):
     rd.write_kitti_poses(tmp_path / "pred" / "09.txt", _straight(300, 1.1))
     out = tmp_path / "odo.json"
     assert cli.main(["odometry", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"),
-                     "--align", "scale", "--out", str(out)]) == 0
+                     "--align", "scale", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["per_sequence"]["09"]["t_err"] == pytest.approx(0, abs=1e-6) and r["protocol"]["alignment"] == "scale"
     assert r["counts"]["frames"] == 300
@@ -478,7 +510,7 @@ def test_cli_odometry_depth_segmentation_in_process(tmp_path, capsys):
     np.save(tmp_path / "dpred" / "a.npy", np.full((20, 30), 5.0))
     out = tmp_path / "depth.json"
     assert cli.main(["depth", "--gt", str(tmp_path / "dgt"), "--pred", str(tmp_path / "dpred"),
-                     "--out", str(out)]) == 0
+                     "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["metrics"]["abs_rel"] == pytest.approx(0, abs=1e-9) and r["counts"]["images"] == 1
     assert r["protocol"]["cap"] == 80.0 and "depth" in r["protocol"]["resize"]
@@ -490,7 +522,7 @@ def test_cli_odometry_depth_segmentation_in_process(tmp_path, capsys):
     cv2.imwrite(str(tmp_path / "spred" / "000000_10.png"), np.array([[0, 0, 255, 255], [0, 255, 255, 0]], np.uint8))
     out = tmp_path / "seg.json"
     assert cli.main(["segmentation", "--gt", str(tmp_path / "sgt"), "--pred", str(tmp_path / "spred"),
-                     "--out", str(out)]) == 0
+                     "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["metrics"]["pixel_acc"] == pytest.approx(5 / 8) and r["counts"]["pixels"] == 8
     capsys.readouterr()

@@ -47,6 +47,22 @@ def test_export_writes_weights_that_load_without_pickled_code(run_dir, tmp_path,
         torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
 
 
+def test_out_is_a_directory_or_a_pt_file(run_dir, tmp_path, capsys):
+    # --out DIR (created, no trailing separator needed): DIR/weights.pt, as train's and predict's --out.
+    assert export.main([run_dir, "--out", str(tmp_path / "exported")]) == 0
+    assert (tmp_path / "exported" / "weights.pt").is_file()
+    assert str(tmp_path / "exported" / "weights.pt") in capsys.readouterr().out
+    assert export.main([run_dir, "--out", str(tmp_path / "named.pt")]) == 0 and (tmp_path / "named.pt").is_file()
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(SystemExit):
+        export.main([run_dir, "--out", str(tmp_path / "a_file")])
+    assert "a_file: exists and is not a directory" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        export.main([run_dir, "--out", str(tmp_path / "missing" / "w.pt")])
+    assert "does not exist" in capsys.readouterr().err
+    epc.load_weights(str(tmp_path / "exported"))   # the directory itself loads too
+
+
 def test_loaded_networks_give_bitwise_the_runs_depth(run_dir, tmp_path):
     export.main([run_dir, "--out", str(tmp_path) + os.sep])   # a directory: DIR/weights.pt
     config, loaded = epc.load_weights(str(tmp_path / "weights.pt"))

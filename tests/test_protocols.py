@@ -393,7 +393,7 @@ def test_sceneflow_devkit_demo_reference(tmp_path):
         (est / folder).mkdir(parents=True, exist_ok=True)
         shutil.copy(os.path.join(d, src + ".png"), est / folder / "000000_10.png")
     out = tmp_path / "sf.json"
-    assert cli.main(["sceneflow", "--gt", str(gt), "--pred", str(est), "--out", str(out)]) == 0
+    assert cli.main(["sceneflow", "--gt", str(gt), "--pred", str(est), "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     # docs/evaluation.md: D1 0.13623053 (invalid estimates as -1), Fl 0.20687890, n = 111326.
     assert round(r["metrics"]["d1_all"], 8) == 0.13623053 and round(r["metrics"]["d2_all"], 8) == 0.13623053
@@ -541,7 +541,7 @@ def test_cli_odometry_means_over_sequences(tmp_path):
     io.write_kitti_poses(str(tmp_path / "pred" / "10.txt"), _straight(n, 1.1))
     out = tmp_path / "o.json"
     assert cli.main(["odometry", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"),
-                     "--out", str(out)]) == 0
+                     "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     segs = [0.1 * (L + 1) / L for L in (100, 200) for _ in range((n - L - 2) // 10 + 1)]
     assert r["per_sequence"]["10"]["t_err"] == pytest.approx(np.mean(segs) * 100, rel=1e-6)
@@ -599,7 +599,7 @@ def test_cli_depth_png_gt_disparity_predictions_cap(tmp_path):
     disp = np.full((6, 8), 0.05)       # inverse depth: 1 / 20 m
     np.save(tmp_path / "pred" / "a.npy", disp)
     base = ["depth", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--pred-kind", "disparity",
-            "--no-garg-crop", "--out"]
+            "--no-garg-crop", "--json"]
     # Metric (no scaling), cap 50: 23 pixels of 10 m predicted at 20 m.
     assert cli.main(base + [str(tmp_path / "a.json"), "--cap", "50", "--no-median-scaling"]) == 0
     r = json.loads((tmp_path / "a.json").read_text())
@@ -624,7 +624,7 @@ def test_cli_sintel_and_middlebury_reference(tmp_path):
     np.save(tmp_path / "zero" / "alley_1" / "frame_0002.npy", np.zeros((436, 1024, 2), np.float32))
     out = tmp_path / "s.json"
     assert cli.main(["flow", "--benchmark", "sintel", "--gt", str(gt), "--pred", str(tmp_path / "zero"),
-                     "--out", str(out)]) == 0
+                     "--json", str(out)]) == 0
     m = json.loads(out.read_text())["metrics"]
     assert (round(m["epe_all"], 4), round(m["epe_noc"], 4), round(m["epe_occ"], 4)) == (2.9831, 2.9394, 4.9082)
     md = data_dir("middlebury_flow_rubberwhale")
@@ -634,7 +634,7 @@ def test_cli_sintel_and_middlebury_reference(tmp_path):
     np.save(tmp_path / "mzero" / "flow10.npy", np.zeros((388, 584, 2), np.float32))
     out = tmp_path / "m.json"
     assert cli.main(["flow", "--benchmark", "middlebury", "--gt", str(tmp_path / "mb"),
-                     "--pred", str(tmp_path / "mzero"), "--out", str(out)]) == 0
+                     "--pred", str(tmp_path / "mzero"), "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert round(r["metrics"]["epe_all"], 5) == 1.25604 and r["counts"]["n_all"] == 584 * 388 - 3622
 
@@ -646,7 +646,7 @@ def test_cli_kitti_zero_flow_reference(tmp_path):
     shutil.copy(os.path.join(d, "flow_gt.png"), tmp_path / "gt" / "flow_occ" / "000000_10.png")
     np.save(tmp_path / "pred" / "000000_10.npy", np.zeros((2, 375, 1242), np.float32))   # channel-first
     out = tmp_path / "k.json"
-    assert cli.main(["flow", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--out", str(out)]) == 0
+    assert cli.main(["flow", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"), "--json", str(out)]) == 0
     m = json.loads(out.read_text())["metrics"]
     assert round(m["epe_all"], 4) == 51.0097 and round(100 * m["fl_all"], 2) == 96.50
 
@@ -817,7 +817,7 @@ def test_cli_sintel_pools_pixels_over_frames(tmp_path):
         np.save(tmp_path / "pred" / "s" / f"{name}.npy", np.zeros((1, 3, 2), np.float32))
     out = tmp_path / "r.json"
     assert cli.main(["flow", "--benchmark", "sintel", "--gt", str(gt), "--pred", str(tmp_path / "pred"),
-                     "--out", str(out)]) == 0
+                     "--json", str(out)]) == 0
     m = json.loads(out.read_text())["metrics"]
     # Mean over every pixel of every frame (per-frame averaging would give (7.5 + 2) / 2 for noc).
     assert m["epe_all"] == pytest.approx((5 + 1 + 10 + 6) / 6, rel=1e-6)
@@ -844,7 +844,7 @@ def test_cli_sceneflow_invalid_estimates_read_as_minus_one(tmp_path):
     assert cv2.imwrite(str(tmp_path / "est" / "flow" / name), flow)
     out = tmp_path / "r.json"
     assert cli.main(["sceneflow", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "est"),
-                     "--out", str(out)]) == 0
+                     "--json", str(out)]) == 0
     m = json.loads(out.read_text())["metrics"]
     # Invalid estimate -> -1: |-1 - 2.5| = 3.5 > 3 (as 0 it would be 2.5, an inlier).
     assert m["d1_all"] == pytest.approx(2 / 3) and m["d2_all"] == pytest.approx(2 / 3) and m["fl_all"] == 0.0
@@ -863,7 +863,7 @@ def test_cli_odometry_indexed_estimates(tmp_path):
     np.savetxt(tmp_path / "pred" / "09.txt", np.c_[np.arange(2, n), est[:, :3].reshape(-1, 12)])
     out = tmp_path / "o.json"
     assert cli.main(["odometry", "--gt", str(tmp_path / "gt"), "--pred", str(tmp_path / "pred"),
-                     "--out", str(out)]) == 0
+                     "--json", str(out)]) == 0
     r = json.loads(out.read_text())["per_sequence"]["09"]
     # The snippet ATE runs on the GT frames of the estimate (2..39): 34 snippets, exact up to scale.
     assert r["n_snippets"] == 34 and r["ate_mean"] == pytest.approx(0, abs=1e-9)

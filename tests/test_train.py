@@ -289,7 +289,7 @@ def test_eval_cli_scores_a_trained_run(tmp_path, capsys):
     from epc import eval as eval_cli
 
     train(tiny_config(steps=1), str(tmp_path / "run"), progress=False)
-    assert eval_cli.main(["synthetic", "--checkpoint", str(tmp_path / "run"), "--out", str(tmp_path / "e.json")]) == 0
+    assert eval_cli.main(["synthetic", "--checkpoint", str(tmp_path / "run"), "--json", str(tmp_path / "e.json")]) == 0
     result = json.loads((tmp_path / "e.json").read_text())
     saved = json.loads((tmp_path / "run" / "eval.json").read_text())
     assert result["metrics"]["depth.abs_rel"] == pytest.approx(saved["depth"]["abs_rel"])

@@ -24,6 +24,19 @@ NOT_AVAILABLE = ("not available yet for this task: running a checkpoint on it (a
                  "predictions to files and pass --pred")
 
 
+def kitti_raw_root(args: argparse.Namespace) -> str | None:
+    """depth: the GT of prediction files (--gt), or the KITTI raw root of --checkpoint (--data-root,
+    or --gt as before)."""
+    if args.data_root and not args.checkpoint:
+        raise EvalInputError("--data-root: the KITTI raw root goes with --checkpoint RUN; prediction files "
+                             "are scored with --gt GT --pred PRED")
+    if args.data_root and args.gt:
+        raise EvalInputError("give --data-root or --gt, not both (with --checkpoint both name the KITTI raw root)")
+    if not (args.data_root or args.gt):
+        raise EvalInputError("--gt GT is required (with --checkpoint: --data-root KITTI_RAW_ROOT)")
+    return args.data_root or args.gt
+
+
 def score_depth(args: argparse.Namespace, nets: Networks | None = None) -> dict[str, Any]:
     acc = ev.MeanAccumulator()
     if args.checkpoint:
