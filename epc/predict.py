@@ -3,15 +3,20 @@
     python -m epc.predict --checkpoint runs/default --input frame.png --out pred/      # depth only
     python -m epc.predict --checkpoint runs/default --input my_drive/ --out pred/      # folder of frames
     python -m epc.predict --checkpoint runs/default/checkpoint.pt --input drive.mp4 --out pred/ \\
-        --fov 90 --size 128x416
+        --fov 90 --size 128x416 --stride 2 --max-frames 500
 
 --input is an image file, a folder of frames (png/jpg/jpeg/bmp, sorted by file name; other
-files and sub-folders are ignored) or a video file (anything cv2.VideoCapture decodes). Every
+files and sub-folders are ignored) or a video file (anything cv2.VideoCapture decodes).
+--stride K takes every K-th frame (0, K, 2K, ...), --max-frames N at most N of them. Every
 frame is resized to the network size (the checkpoint's data.height x data.width, or --size HxW,
 multiples of 8) and the results are resized back to the input size (flow vectors rescaled).
-All frames of a folder must have the same size.
+The frames of a folder are all decoded once before any network runs: an unreadable frame, or
+one of another size than the first, stops there naming the file. A video whose header promises
+more frames than it decodes gets a one-line warning.
 
-Written to --out, per frame t (zero-padded, 000000, 000001, ...):
+Written to --out, per frame t: t is the file name without extension for an image or a folder's
+frames (depth/frame_0001.png), the zero-padded index in the video for a video's (000000, 000001,
+...; with --stride 2: 000000, 000002, ...):
 
     depth/t.png           colour-mapped depth (inverse depth, INFERNO; near = bright)
     depth/t.npy           float32 (H, W) depth at the input size, in the network's (unknown) scale
@@ -32,7 +37,7 @@ and, for every frame that has a next frame (all but the last):
 and, for a sequence (2+ frames):
 
     trajectory.txt        camera-to-world poses, KITTI format (12 numbers a line, one line per
-                          frame, the first frame the identity), in the network's depth scale
+                          frame in order, the first frame the identity), in the network's depth scale
     trajectory.png        top view (x-z plane, x right, z forward up the picture) of the path
 
 The chain is P_0 = I, P_{t+1} = P_t @ inv(T_{t->t+1}), with T_{t->t+1} the "next" pose of
@@ -44,7 +49,9 @@ Intrinsics (at the input size): --intrinsics fx,fy,cx,cy, else a pinhole with ho
 of view --fov (default epc.data.other.DEFAULT_FOV_DEG = 75 degrees), scaled to the network size.
 A single image gives depth only. Runs on the CPU unless --device says otherwise, without
 gradient; a progress bar goes to stderr (--no-progress turns it off). Bad arguments, an
-unreadable input or checkpoint exit with code 2 and a message naming the problem.
+unreadable input or checkpoint exit with code 2 and a message naming the problem. Ctrl-C stops
+after the outputs written so far, writes the trajectory of the frames done, says where it stopped
+and exits with code 130.
 """
 import argparse
 import itertools
@@ -70,6 +77,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     k.add_argument("--fov", type=float, help=f"horizontal field of view in degrees (default {DEFAULT_FOV_DEG:g})")
     k.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="pinhole intrinsics in pixels of the input size")
     parser.add_argument("--size", metavar="HxW", help="network input size (default: the checkpoint's data size)")
+    parser.add_argument("--stride", type=int, default=1, metavar="K", help="every K-th frame of a video or folder "
+                        "(default 1: every frame)")
+    parser.add_argument("--max-frames", type=int, metavar="N", help="at most N frames (after --stride)")
     parser.add_argument("--moving-threshold", type=float,
                         help="the HMP's ||M_d|| above which a pixel is moving in moving/*_mask.png (default: the "
                              f"evaluation protocol's, {SYNTHETIC_MOVING_THRESHOLD:g} for a synthetic-world run, "
@@ -85,6 +95,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         fov = DEFAULT_FOV_DEG if args.fov is None else args.fov
         if not 0 < fov < 180:
             raise ValueError(f"--fov: must be in (0, 180) degrees, got {fov:g}")
+        if args.stride < 1:
+            raise ValueError(f"--stride: must be an integer >= 1, got {args.stride}")
+        if args.max_frames is not None and args.max_frames < 1:
+            raise ValueError(f"--max-frames: must be an integer >= 1, got {args.max_frames}")
         if not args.alpha_s >= 0:
             raise ValueError(f"--alpha-s: must be >= 0, got {args.alpha_s}")
         try:
@@ -106,12 +120,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.moving_threshold is None:
         args.moving_threshold = SYNTHETIC_MOVING_THRESHOLD if config.data.source == "synthetic" else KITTI_MOVING_THRESHOLD
 
-    try:   # the first frame is decoded here, so an unreadable input stops before anything is written
-        source = FrameSource(args.input)
+    try:   # a folder's frames and a video's first are decoded here: a bad input stops before anything is written
+        source = FrameSource(args.input, args.stride, args.max_frames)
+        source.check()
         frames = iter(source)
         first = next(frames)
     except InputError as error:
         parser.error(f"--input: {error}")
+    except KeyboardInterrupt:
+        print("\nepc.predict: interrupted (Ctrl-C) before the first frame; nothing written", file=sys.stderr)
+        return 130
 
     predictor = Predictor(nets, net_size, device, K, fov, args.alpha_s, args.moving_threshold, args.out)
     try:
@@ -120,6 +138,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"\nepc.predict: error: {error} (outputs of the frames before it are kept in {args.out})",
               file=sys.stderr)
         return 2
+    if source.shortfall:
+        print(f"epc.predict: warning: {args.input}: the video's header promises {source.shortfall[0]} frames, "
+              f"{source.shortfall[1]} decoded", file=sys.stderr)
+    if predictor.interrupted:   # one line: where it stopped and what is kept
+        where = f"after frame {predictor.stems[-1]} ({n} of {source.total or '?'})" if n else "during the first frame"
+        kept = f" and trajectory.txt ({len(poses)} poses)" if poses is not None else ""
+        print(f"epc.predict: interrupted (Ctrl-C) {where}; the outputs so far{kept} are in {args.out}", file=sys.stderr)
+        return 130
 
     c = predictor.counts
     H, W = predictor.input_size

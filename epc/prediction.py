@@ -35,16 +35,31 @@ class InputError(Exception):
 
 class FrameSource:
     """The frames of an image file, a folder of frames or a video, decoded one at a time as
-    float32 (H, W, 3) RGB in [0, 1]. ``total`` is the frame count (a video's is the container's
-    estimate); ``names`` what each frame came from, for messages."""
+    (name, stem, float32 (H, W, 3) RGB in [0, 1]): name says where the frame came from, for
+    messages; stem names its outputs: the file name without extension for an image or a folder's
+    frame, the zero-padded index in the video for a video frame (000000, 000002, ... with stride 2).
 
-    def __init__(self, path: str) -> None:
-        self.path, self.video = path, None
+    stride: every stride-th frame (0, stride, 2 stride, ...); max_frames: at most that many of
+    them. ``total`` is the count to run (a video's from the container's estimate, None if it has
+    none); after a video is read, ``shortfall`` is (frames the header promised, frames decoded)
+    when it decoded fewer, else None."""
+
+    def __init__(self, path: str, stride: int = 1, max_frames: int | None = None) -> None:
+        self.path, self.video, self.stride, self.max_frames = path, None, stride, max_frames
+        self.shortfall = None
         if os.path.isdir(path):
             files = sorted(f for f in os.listdir(path) if os.path.splitext(f)[1].lower() in FRAME_EXTENSIONS
                            and os.path.isfile(os.path.join(path, f)))
             if not files:
                 raise InputError(f"{path}: folder holds no frames (png/jpg/jpeg/bmp)")
+            files = files[::stride][:max_frames]
+            seen = {}
+            for f in files:   # the outputs are named by the stem: two frames may not share one
+                stem = os.path.splitext(f)[0]
+                if stem in seen:
+                    raise InputError(f"{os.path.join(path, f)}: has the name {stem!r} of {seen[stem]} too "
+                                     "(the outputs are named by the file name without extension)")
+                seen[stem] = f
             self.files = [os.path.join(path, f) for f in files]
             self.kind, self.total = "folder", len(self.files)
         elif not os.path.exists(path):
@@ -57,30 +72,59 @@ class FrameSource:
                 cap.release()
                 raise InputError(f"{path}: cannot be read as an image or opened as a video (cv2.VideoCapture)")
             self.video, self.kind = cap, "video"
-            self.total = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0) or None
+            self.header_count = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0) or None
+            self.total = self.header_count and -(-self.header_count // stride)
+            if self.total and max_frames:
+                self.total = min(self.total, max_frames)
 
-    def __iter__(self) -> Iterator[tuple[str, np.ndarray]]:
+    def check(self) -> None:
+        """Decodes every frame of a folder once, before any network runs: an unreadable frame or one
+        of another size stops here, naming the file (a video is checked as it is read)."""
+        if self.video is not None or len(self.files) < 2:
+            return
+        first = None
+        for f in self.files:
+            try:
+                shape = io.read_image(f).shape[:2]
+            except (FileNotFoundError, ValueError) as error:
+                raise InputError(str(error)) from None
+            if first is None:
+                first = (f, shape)
+            elif shape != first[1]:
+                raise InputError(f"{f}: frame is {shape[1]}x{shape[0]} (WxH), the first frame ({first[0]}) "
+                                 f"{first[1][1]}x{first[1][0]}; all frames must have one size")
+
+    def __iter__(self) -> Iterator[tuple[str, str, np.ndarray]]:
         if self.video is None:
             for f in self.files:
                 try:
-                    yield f, io.read_image(f)
+                    yield f, os.path.splitext(os.path.basename(f))[0], io.read_image(f)
                 except (FileNotFoundError, ValueError) as error:
                     raise InputError(str(error)) from None
             return
-        n = 0
+        index = kept = 0   # frames of the video seen, frames given out
         try:
-            while True:
+            while self.max_frames is None or kept < self.max_frames:
+                if index % self.stride:   # skipped frames are only grabbed, not decoded
+                    if not self.video.grab():
+                        break
+                    index += 1
+                    continue
                 ok, bgr = self.video.read()
                 if not ok:
                     break
-                n += 1
+                index, kept = index + 1, kept + 1
                 rgb = np.ascontiguousarray(bgr[..., ::-1])
                 scale = 65535.0 if rgb.dtype == np.uint16 else 255.0
-                yield f"{self.path} frame {n - 1}", rgb.astype(np.float32) / np.float32(scale)
+                yield f"{self.path} frame {index - 1}", f"{index - 1:06d}", rgb.astype(np.float32) / np.float32(scale)
+            else:
+                index = None   # stopped at max_frames: the rest was not read
         finally:
             self.video.release()
-        if n == 0:
+        if index == 0:
             raise InputError(f"{self.path}: cv2.VideoCapture opened it but decoded no frame")
+        if index is not None and self.header_count and index < self.header_count:
+            self.shortfall = (self.header_count, index)
 
 
 def parse_intrinsics(text: str) -> np.ndarray:
@@ -150,13 +194,13 @@ class Predictor:
         small = resize_image(rgb, *self.net_size)
         return torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1)))[None].to(self.device)
 
-    def write_depth(self, t: int, depth: torch.Tensor) -> None:
+    def write_depth(self, name: str, depth: torch.Tensor) -> None:
         full = resize_map(depth, self.input_size).astype(np.float32)
-        np.save(os.path.join(self.out, "depth", f"{t:06d}.npy"), full)
-        write_rgb(os.path.join(self.out, "depth", f"{t:06d}.png"), colorize_depth(full))
+        np.save(os.path.join(self.out, "depth", f"{name}.npy"), full)
+        write_rgb(os.path.join(self.out, "depth", f"{name}.png"), colorize_depth(full))
         self.counts["depth"] += 1
 
-    def pair(self, t: int, x_prev: torch.Tensor, x_t: torch.Tensor, x_next: torch.Tensor, depth_t: torch.Tensor,
+    def pair(self, name: str, x_prev: torch.Tensor, x_t: torch.Tensor, x_next: torch.Tensor, depth_t: torch.Tensor,
              depth_next: torch.Tensor, rgb: np.ndarray) -> None:
         """Flow t -> t+1, the pose T_{t->t+1} and the HMP of frame t against t+1."""
         flow_ts, flow_st = self.nets.flows(x_t, x_next)
@@ -164,7 +208,6 @@ class Predictor:
         self.steps.append(T[0].numpy())
         parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, self.K_net, T.float(), self.alpha_s)
         H, W = self.input_size
-        name = f"{t:06d}"
         flow = resize_flow(flow_ts, (H, W))[0].permute(1, 2, 0).numpy().astype(np.float32)
         np.save(os.path.join(self.out, "flow", name + ".npy"), flow)
         write_rgb(os.path.join(self.out, "flow", name + ".png"), flow_to_color(flow))
@@ -182,29 +225,35 @@ class Predictor:
             self.counts[key] += 1
 
     @torch.no_grad()
-    def run(self, frames: Iterable[tuple[str, np.ndarray]], total: int | None = None,
+    def run(self, frames: Iterable[tuple[str, str, np.ndarray]], total: int | None = None,
             progress: bool = True) -> tuple[int, np.ndarray | None]:
-        """frames: iterable of (name, float32 (H, W, 3) RGB); returns (frame count, poses or None)."""
+        """frames: iterable of (name, stem, float32 (H, W, 3) RGB); returns (frame count, poses or None).
+        Ctrl-C (KeyboardInterrupt) stops after what is written (``interrupted`` is then True): the
+        trajectory of the frames done is still written."""
         os.makedirs(os.path.join(self.out, "depth"), exist_ok=True)
         bar = ProgressBar("epc.predict", total, "frames", progress and (total or 2) > 1)
-        prev = cur = None   # (index, rgb, network input, depth)
-        n = 0
-        for name, rgb in frames:
-            x = self.tensor(rgb, name)
-            frame = (n, rgb, x, self.nets.depth(x))
-            self.write_depth(n, frame[3])
-            if cur is not None:
-                if n == 1:
-                    for d in ("flow", "visibility", "moving"):
-                        os.makedirs(os.path.join(self.out, d), exist_ok=True)
-                x_prev = prev[2] if prev is not None else cur[2]   # frame 0: itself as its previous
-                self.pair(cur[0], x_prev, cur[2], x, cur[3], frame[3], cur[1])
-            prev, cur = cur, frame
-            n += 1
-            bar.update(n)
-        bar.close()
-        poses = None
-        if n >= 2:
+        prev = cur = None   # (stem, rgb, network input, depth)
+        self.stems, self.interrupted = [], False
+        try:
+            for name, stem, rgb in frames:
+                x = self.tensor(rgb, name)
+                frame = (stem, rgb, x, self.nets.depth(x))
+                self.write_depth(stem, frame[3])
+                self.stems.append(stem)
+                if cur is not None:
+                    if len(self.stems) == 2:
+                        for d in ("flow", "visibility", "moving"):
+                            os.makedirs(os.path.join(self.out, d), exist_ok=True)
+                    x_prev = prev[2] if prev is not None else cur[2]   # frame 0: itself as its previous
+                    self.pair(cur[0], x_prev, cur[2], x, cur[3], frame[3], cur[1])
+                prev, cur = cur, frame
+                bar.update(len(self.stems))
+        except KeyboardInterrupt:
+            self.interrupted = True
+        finally:
+            bar.close()
+        n, poses = len(self.stems), None
+        if self.steps:   # one pose per frame whose step to the next is done, and the last one's
             chain = [np.eye(4)]
             for T in self.steps:
                 chain.append(chain[-1] @ np.linalg.inv(T))

@@ -53,15 +53,17 @@ def run_cli(args):
                           capture_output=True, text=True, timeout=120)
 
 
-def check_outputs(out, n, size):
-    """Every expected file of an n-frame input at input size (H, W); returns the poses."""
+def check_outputs(out, stems, size):
+    """Every expected file of the frames named stems (in order) at input size (H, W), and no other
+    depth; returns the poses."""
     H, W = size
-    for t in range(n):
-        depth = np.load(out / "depth" / f"{t:06d}.npy")
+    n = len(stems)
+    assert sorted(os.listdir(out / "depth")) == sorted(f"{t}{ext}" for t in stems for ext in (".npy", ".png"))
+    for t in stems:
+        depth = np.load(out / "depth" / f"{t}.npy")
         assert depth.shape == (H, W) and depth.dtype == np.float32 and np.isfinite(depth).all() and depth.min() > 0
-        assert cv2.imread(str(out / "depth" / f"{t:06d}.png")).shape == (H, W, 3)
-    pairs = [f"{t:06d}" for t in range(n - 1)]
-    for name in pairs:
+        assert cv2.imread(str(out / "depth" / f"{t}.png")).shape == (H, W, 3)
+    for name in stems[:-1]:
         flow = np.load(out / "flow" / f"{name}.npy")
         assert flow.shape == (H, W, 2) and flow.dtype == np.float32 and np.isfinite(flow).all()
         decoded, valid = io.read_kitti_flow_png(str(out / "flow" / f"{name}_kitti.png"))
@@ -72,7 +74,7 @@ def check_outputs(out, n, size):
                         f"moving/{name}_mask.png"):
             assert cv2.imread(str(out / picture)).shape == (H, W, 3), picture
     for folder in ("flow", "visibility", "moving"):   # nothing for the last frame
-        assert not (out / folder / f"{n - 1:06d}.png").exists()
+        assert not (out / folder / f"{stems[-1]}.png").exists()
     rows = np.loadtxt(out / "trajectory.txt", ndmin=2)
     assert rows.shape == (n, 12) and np.isfinite(rows).all()
     np.testing.assert_allclose(rows[0], np.eye(4)[:3].ravel(), atol=1e-12)
@@ -91,7 +93,7 @@ def test_kitti_pair_as_a_two_frame_sequence(checkpoint, tmp_path, capsys):
     out = tmp_path / "out"
     assert run_main(["--checkpoint", checkpoint, "--input", frames, "--out", out]) == 0
     H, W = cv2.imread(str(frames / "frame1.png")).shape[:2]
-    poses = check_outputs(out, 2, (H, W))
+    poses = check_outputs(out, ["frame1", "frame2"], (H, W))   # the outputs keep the input names
     printed = capsys.readouterr().out
     assert "2 frame(s)" in printed and "network size 32x64" in printed and str(out) in printed
     # The ends: frame 0 stands in for its missing previous frame, so P_1 = inv(T_{0->1}), the
@@ -110,10 +112,11 @@ def test_sintel_frames_with_size_and_intrinsics(checkpoint, tmp_path, capsys):
     code = run_main(["--checkpoint", os.path.join(checkpoint, "checkpoint.pt"), "--input", SINTEL, "--out", out,
                      "--size", "64x128", "--intrinsics", "1120,1120,511.5,217.5", "--moving-threshold", "0.001"])
     assert code == 0
-    n = len([f for f in os.listdir(SINTEL) if f.endswith(".png")])
+    stems = sorted(f[:-4] for f in os.listdir(SINTEL) if f.endswith(".png"))
+    n = len(stems)
     assert n >= 4
     H, W = cv2.imread(os.path.join(SINTEL, "frame_0001.png")).shape[:2]
-    check_outputs(out, n, (H, W))
+    check_outputs(out, stems, (H, W))
     printed = capsys.readouterr().out
     assert f"{n} frame(s) of {W}x{H}" in printed and "network size 64x128" in printed
 
@@ -124,14 +127,12 @@ def test_single_image_writes_depth_only(checkpoint, tmp_path, capsys):
     image = os.path.join(KITTI_PAIR, "frame1.png")
     assert run_main(["--checkpoint", checkpoint, "--input", image, "--out", out, "--fov", "90"]) == 0
     assert sorted(os.listdir(out)) == ["depth"]
-    assert sorted(os.listdir(out / "depth")) == ["000000.npy", "000000.png"]
-    assert np.load(out / "depth" / "000000.npy").shape == cv2.imread(image).shape[:2]
+    assert sorted(os.listdir(out / "depth")) == ["frame1.npy", "frame1.png"]
+    assert np.load(out / "depth" / "frame1.npy").shape == cv2.imread(image).shape[:2]
     assert "depth only" in capsys.readouterr().out
 
 
-def test_synthetic_video(checkpoint, tmp_path, capsys):
-    path = tmp_path / "clip.avi"
-    H, W, n = 60, 100, 5   # not multiples of 8: the network input is resized, the outputs are not
+def write_video(path, n, H=60, W=100):
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
     assert writer.isOpened()
     yy, xx = np.mgrid[0:H, 0:W]
@@ -139,10 +140,99 @@ def test_synthetic_video(checkpoint, tmp_path, capsys):
         frame = np.stack([(xx * 2 + 6 * k) % 256, (yy * 4) % 256, ((xx + yy + 3 * k) * 3) % 256], 2)
         writer.write(frame.astype(np.uint8))
     writer.release()
+    return path
+
+
+def test_synthetic_video(checkpoint, tmp_path, capsys):
+    H, W, n = 60, 100, 5   # not multiples of 8: the network input is resized, the outputs are not
+    path = write_video(tmp_path / "clip.avi", n, H, W)
     out = tmp_path / "out"
     assert run_main(["--checkpoint", checkpoint, "--input", path, "--out", out]) == 0
-    check_outputs(out, n, (H, W))
-    assert "(video)" in capsys.readouterr().out
+    check_outputs(out, [f"{t:06d}" for t in range(n)], (H, W))
+    captured = capsys.readouterr()
+    assert "(video)" in captured.out and captured.err == ""   # --no-progress: nothing on stderr
+
+
+def test_stride_and_max_frames_keep_the_original_frame_numbers(checkpoint, tmp_path, capsys):
+    video = write_video(tmp_path / "clip.avi", 7)
+    out = tmp_path / "video"
+    assert run_main(["--checkpoint", checkpoint, "--input", video, "--out", out, "--stride", "2"]) == 0
+    poses = check_outputs(out, ["000000", "000002", "000004", "000006"], (60, 100))
+    assert len(poses) == 4 and "4 frame(s)" in capsys.readouterr().out
+    out = tmp_path / "video_max"
+    assert run_main(["--checkpoint", checkpoint, "--input", video, "--out", out, "--stride", "3",
+                     "--max-frames", "2"]) == 0
+    check_outputs(out, ["000000", "000003"], (60, 100))
+    assert capsys.readouterr().err == ""   # stopped by --max-frames: no shortfall warning
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(6):
+        cv2.imwrite(str(folder / f"img_{k:02d}.jpg"), rng.integers(0, 256, (32, 64, 3), dtype=np.uint8))
+    out = tmp_path / "folder"
+    assert run_main(["--checkpoint", checkpoint, "--input", folder, "--out", out, "--stride", "2",
+                     "--max-frames", "2"]) == 0
+    check_outputs(out, ["img_00", "img_02"], (32, 64))
+
+
+def test_a_video_shorter_than_its_header_warns_once(checkpoint, tmp_path, capsys, monkeypatch):
+    real = cv2.VideoCapture
+
+    class Promising:   # a container whose header counts 3 frames more than it holds
+        def __init__(self, path):
+            self.cap = real(path)
+
+        def get(self, prop):
+            return self.cap.get(prop) + (3 if prop == cv2.CAP_PROP_FRAME_COUNT else 0)
+
+        def __getattr__(self, name):
+            return getattr(self.cap, name)
+
+    monkeypatch.setattr(prediction.cv2, "VideoCapture", Promising)
+    video = write_video(tmp_path / "clip.avi", 4)
+    assert run_main(["--checkpoint", checkpoint, "--input", video, "--out", tmp_path / "out"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"epc.predict: warning: {video}: the video's header promises 7 frames, 4 decoded"]
+    check_outputs(tmp_path / "out", [f"{t:06d}" for t in range(4)], (60, 100))
+
+
+def test_ctrl_c_keeps_the_frames_done_and_their_trajectory(checkpoint, tmp_path, capsys, monkeypatch):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(6):
+        cv2.imwrite(str(folder / f"f{k}.png"), rng.integers(0, 256, (32, 64, 3), dtype=np.uint8))
+    parse, calls = prediction.parse_motion, []
+
+    def interrupted_at_the_third_pair(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt   # what Ctrl-C raises, here while frame f2 -> f3 is parsed
+        return parse(*args)
+
+    monkeypatch.setattr(prediction, "parse_motion", interrupted_at_the_third_pair)
+    out = tmp_path / "out"
+    assert run_main(["--checkpoint", checkpoint, "--input", folder, "--out", out]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"epc.predict: interrupted (Ctrl-C) after frame f3 (4 of 6); the outputs so far and "
+                   f"trajectory.txt (4 poses) are in {out}"]
+    assert sorted(os.listdir(out / "depth")) == [f"f{k}{e}" for k in range(4) for e in (".npy", ".png")]
+    assert sorted(os.listdir(out / "flow")) == [f"f{k}{e}" for k in range(2) for e in (".npy", ".png", "_kitti.png")]
+    rows = np.loadtxt(out / "trajectory.txt", ndmin=2)   # f3's pose came before the interrupted parse
+    assert rows.shape == (4, 12) and np.isfinite(rows).all() and (out / "trajectory.png").is_file()
+
+
+def test_the_progress_bar_into_a_log_and_with_no_progress(checkpoint, tmp_path, capsys):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(12):
+        cv2.imwrite(str(folder / f"{k:02d}.png"), np.full((32, 64, 3), 20 * k, np.uint8))
+    args = ["--checkpoint", checkpoint, "--input", str(folder), "--out", str(tmp_path / "out")]
+    assert predict.main(args) == 0
+    lines = capsys.readouterr().err.splitlines()   # not a terminal: whole lines, the start and the end
+    assert len(lines) == 2 and lines[0].startswith("epc.predict") and "12/12" in lines[1], lines
+    assert predict.main(args + ["--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
 
 
 def test_cli_errors_exit_2_without_traceback(checkpoint, tmp_path):
@@ -160,7 +250,8 @@ def test_cli_errors_exit_2_without_traceback(checkpoint, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["bad_size", "bad_size_text", "empty_folder", "missing_input", "not_a_video",
-                                  "garbage_checkpoint", "incompatible_checkpoint", "bad_intrinsics", "mixed_sizes"])
+                                  "garbage_checkpoint", "incompatible_checkpoint", "bad_intrinsics", "mixed_sizes",
+                                  "unreadable_frame", "same_stem", "bad_stride", "bad_max_frames"])
 def test_error_cases(case, checkpoint, tmp_path, capsys):
     need(KITTI_PAIR)
     image = os.path.join(KITTI_PAIR, "frame1.png")
@@ -197,12 +288,31 @@ def test_error_cases(case, checkpoint, tmp_path, capsys):
         source.mkdir()
         shutil.copy(image, source / "a.png")
         cv2.imwrite(str(source / "b.png"), np.zeros((40, 80, 3), np.uint8))
-        expected = "all frames must have one size"
+        shutil.copy(image, source / "c.png")
+        expected = "b.png: frame is 80x40 (WxH), the first frame"
+    elif case == "unreadable_frame":   # the last frame of the folder: found before any frame is run
+        source = tmp_path / "broken"
+        source.mkdir()
+        for name in ("a.png", "b.png"):
+            shutil.copy(image, source / name)
+        (source / "c.png").write_bytes(b"\x89PNG cut short")
+        expected = "c.png"
+    elif case == "same_stem":
+        source = tmp_path / "stems"
+        source.mkdir()
+        shutil.copy(image, source / "a.png")
+        cv2.imwrite(str(source / "a.jpg"), cv2.imread(image))
+        expected = "has the name 'a' of a.jpg too"
+    elif case == "bad_stride":
+        extra, expected = ["--stride", "0"], "--stride: must be an integer >= 1"
+    elif case == "bad_max_frames":
+        extra, expected = ["--max-frames", "0"], "--max-frames: must be an integer >= 1"
     code = run_main(["--checkpoint", ckpt, "--input", source, "--out", tmp_path / "out", *extra])
     err = capsys.readouterr().err
     assert code == 2 and expected in err, err
-    if case in ("empty_folder", "missing_input", "not_a_video", "mixed_sizes"):
+    if case in ("empty_folder", "missing_input", "not_a_video", "mixed_sizes", "unreadable_frame", "same_stem"):
         assert str(source) in err
+        assert not (tmp_path / "out").exists()   # stopped before any frame was run or written
     if case in ("garbage_checkpoint", "incompatible_checkpoint"):
         assert str(ckpt) in err
 
@@ -228,6 +338,6 @@ def test_the_moving_mask_is_the_norm_of_m_d_over_the_threshold(checkpoint, tmp_p
     out = tmp_path / "out"
     assert run_main(["--checkpoint", checkpoint, "--input", frames, "--out", out, "--moving-threshold", "3"]) == 0
     image = cv2.imread(str(frames / "0.png"))
-    tinted = (cv2.imread(str(out / "moving" / "000000_mask.png")) != image).any(2)
+    tinted = (cv2.imread(str(out / "moving" / "0_mask.png")) != image).any(2)
     assert tinted[:, :32].all() and not tinted[:, 32:].any()
-    assert (cv2.imread(str(out / "moving" / "000000.png")) != image).any(2).all()   # S itself everywhere
+    assert (cv2.imread(str(out / "moving" / "0.png")) != image).any(2).all()   # S itself everywhere
