@@ -13,7 +13,7 @@ from typing import Any, List, Optional
 
 STAGE_KINDS = ("depth_motion", "flow")
 KITTI_SPLITS = ("eigen_zhou", "all")
-PRESETS = ("default", "kitti-mono", "kitti-stereo")
+PRESETS = ("default", "synthetic-long", "kitti-mono", "kitti-stereo")
 PRECISIONS = ("fp32", "bf16")
 SOURCES = ("synthetic", "kitti", "video", "frames")
 MAX_PIXELS = 2**31 - 1   # the C++ operators index an image plane with 32-bit integers
@@ -67,15 +67,18 @@ class StageConfig:
 
 def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_flow_round: int, rounds: int = 2,
                lr: float = 2e-4, lr_round: float = 2e-5, fc: float = 0.005, ds: float = 1.0,
-               mc: float = 0.25) -> list[StageConfig]:
+               mc: float = 0.25, lr_flow_round: Optional[float] = None) -> list[StageConfig]:
     """The stages of the paper's Algorithm 1 (ds: lambda_ds of the depth stages, mc: lambda_mc of the
-    rounds; the paper's 1 and 0.25)."""
+    rounds, lr_flow_round: the learning rate of the rounds' flow stages, default lr_round; the paper's
+    1, 0.25 and 2e-5)."""
+    lr_flow_round = lr_round if lr_flow_round is None else lr_flow_round
     stages = [StageConfig("1_depth_motion", "depth_motion", [1, 0, ds, 0, 0, 0, 0], 0.0, lr, steps_depth),
               StageConfig("2_flow", "flow", [0, 1, 0, 1, 0, 0, 0], 0.0, lr, steps_flow)]
     for r in range(1, rounds + 1):
         stages.append(StageConfig(f"3a_depth_round{r}", "depth_motion", [1, 0, ds, 0, 0.05, mc, 0], 0.01, lr_round,
                                   steps_depth_round))
-        stages.append(StageConfig(f"3b_flow_round{r}", "flow", [0, 1, 0, 1, 0, 0, fc], 0.01, lr_round, steps_flow_round))
+        stages.append(StageConfig(f"3b_flow_round{r}", "flow", [0, 1, 0, 1, 0, 0, fc], 0.01, lr_flow_round,
+                                  steps_flow_round))
     return stages
 
 
@@ -83,17 +86,19 @@ def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
-    # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with two measured departures,
-    # lambda_ds 0.01 and lambda_mc 0 in the rounds (docs/method.md, section 6; numbers in docs/results.md).
-    stages: List[StageConfig] = field(default_factory=lambda: algorithm1(2200, 400, 70, 70, ds=0.01, mc=0.0))
+    # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with measured departures:
+    # lambda_ds 0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 0.05
+    # (docs/method.md, section 6; numbers in docs/results.md).
+    stages: List[StageConfig] = field(default_factory=lambda: algorithm1(2200, 1000, 70, 200, ds=0.01, mc=0.0, fc=0.05,
+                                                                         lr_flow_round=2e-4))
     # L_vs(D) where no flow exists (stage 1): "min" = per-pixel minimum over the sources (monodepth2),
     # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see
     # epc.losses.rigid_view_synthesis_without_flow.
     reprojection: str = "min"
-    # Where L_fc teaches OptFlowNet the rigid flow: "occluded" (1 - V, the paper) or
-    # "occluded_or_out_of_view" (also where the rigid match leaves the source); see
-    # epc.losses.flow_consistency_region.
-    fc_region: str = "occluded"
+    # Where L_fc teaches OptFlowNet the rigid flow: "occluded" (1 - V, the paper's formula) or
+    # "occluded_or_out_of_view" (also where the rigid match leaves the source, which the paper counts as
+    # non-visible too); see epc.losses.flow_consistency_region.
+    fc_region: str = "occluded_or_out_of_view"
     seed: int = 0
     precision: str = "fp32"
     channels_last: bool = True         # networks and their inputs in channels-last (NHWC) memory format
@@ -104,15 +109,19 @@ class TrainConfig:
     eval_batches: Optional[int] = None  # limit held-out evaluation batches (None: all)
     # Held-out evaluation every curve_every steps inside the flow stages too (besides every stage end), for
     # the learning curves (eval.json "curve", curves.png, TensorBoard heldout/*); None: stage ends only.
-    # 70: 5 points inside the default run's 2_flow, none inside its 70-step rounds (the cost: README).
-    curve_every: Optional[int] = 70
+    # 200: 4 points inside the default run's 2_flow, none inside its 200-step rounds (the cost: README).
+    curve_every: Optional[int] = 200
     stereo_weights: List[float] = field(default_factory=lambda: [4.0, 10.0, 1.0])  # cvs, cs, left-right
 
 
 def preset(name: str) -> TrainConfig:
-    """'default' (synthetic, minutes on a CPU), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
+    """'default' (synthetic, minutes on a CPU), 'synthetic-long' (the same world and networks, about 4x
+    the steps: an hour on 2 CPU cores), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
     if name == "default":
         return TrainConfig()
+    if name == "synthetic-long":
+        return TrainConfig(stages=algorithm1(8_000, 4_000, 500, 1_000, ds=0.01, mc=0.0, fc=0.05, lr_flow_round=2e-4),
+                           checkpoint_every=500, curve_every=500)
     if name in ("kitti-mono", "kitti-stereo"):
         stereo = name == "kitti-stereo"
         data = DataConfig(source="kitti", height=256, width=832, batch_size=4, stereo=stereo, cache_dir=None)
@@ -123,7 +132,8 @@ def preset(name: str) -> TrainConfig:
             for s in stages:
                 if s.train == "depth_motion":
                     s.lambdas[0] = 2.5
-        return TrainConfig(data=data, model=model, stages=stages, reprojection="inside_mean", checkpoint_every=2000,
+        return TrainConfig(data=data, model=model, stages=stages, reprojection="inside_mean", fc_region="occluded",
+                           checkpoint_every=2000,
                            log_every=50, image_every=1000)
     raise ValueError(f"unknown preset {name!r}: choose from {', '.join(repr(p) for p in PRESETS)}")
 

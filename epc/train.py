@@ -3,6 +3,7 @@ OptFlowNet with Algorithm 1 of EPC++, then evaluates them.
 
     python -m epc.train                          # built-in synthetic world, minutes on a CPU
     python -m epc.train --stereo                 # adds the stereo terms
+    python -m epc.train --preset synthetic-long  # the same world, about 4x the steps: under an hour on 2 cores
     python -m epc.train --preset kitti-mono --data-root /data/kitti_raw   # Eigen/Zhou training split
     python -m epc.train --set data.source=video --data-root drive.mp4    # your own footage
     python -m epc.train --config run.yaml --set data.height=96 --set stages.0.steps=50
@@ -28,7 +29,7 @@ from .training import NonFiniteLoss, train
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--preset", default="default", help="default | kitti-mono | kitti-stereo")
+    parser.add_argument("--preset", default="default", help="default | synthetic-long | kitti-mono | kitti-stereo")
     parser.add_argument("--config", help="YAML or JSON file with (part of) the configuration")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a field, e.g. data.height=96 or stages.0.steps=50 (repeatable)")

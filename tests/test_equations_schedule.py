@@ -54,17 +54,36 @@ def test_kitti_stereo_preset():
     assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.stereo_weights == [4.0, 10.0, 1.0]
 
 
+def _default_stages(steps):
+    # Algorithm 1 shortened, with its documented departures: lambda_ds 0.01, lambda_mc 0, and the rounds'
+    # flow stages at lr 2e-4 with lambda_fc 0.05.
+    s1, s2, s3a, s3b = steps
+    return [(NAMES[0], KINDS[0], [1, 0, 0.01, 0, 0, 0, 0], 0.0, 2e-4, s1),
+            (NAMES[1], KINDS[1], [0, 1, 0, 1, 0, 0, 0], 0.0, 2e-4, s2),
+            (NAMES[2], KINDS[2], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, s3a),
+            (NAMES[3], KINDS[3], [0, 1, 0, 1, 0, 0, 0.05], 0.01, 2e-4, s3b),
+            (NAMES[4], KINDS[4], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, s3a),
+            (NAMES[5], KINDS[5], [0, 1, 0, 1, 0, 0, 0.05], 0.01, 2e-4, s3b)]
+
+
 def test_default_preset_as_configured():
-    # Algorithm 1 shortened, with its two documented departures: lambda_ds 0.01 and lambda_mc 0.
     c = cfg.preset("default")
-    assert _table(c.stages) == [
-        (NAMES[0], KINDS[0], [1, 0, 0.01, 0, 0, 0, 0], 0.0, 2e-4, 2200),
-        (NAMES[1], KINDS[1], [0, 1, 0, 1, 0, 0, 0], 0.0, 2e-4, 400),
-        (NAMES[2], KINDS[2], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, 70),
-        (NAMES[3], KINDS[3], [0, 1, 0, 1, 0, 0, 0.005], 0.01, 2e-5, 70),
-        (NAMES[4], KINDS[4], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, 70),
-        (NAMES[5], KINDS[5], [0, 1, 0, 1, 0, 0, 0.005], 0.01, 2e-5, 70)]
-    assert c.reprojection == "min" and c.stereo_weights == [4.0, 10.0, 1.0] and c.data.batch_size == 4
+    assert _table(c.stages) == _default_stages((2200, 1000, 70, 200))
+    assert c.reprojection == "min" and c.fc_region == "occluded_or_out_of_view"
+    assert c.stereo_weights == [4.0, 10.0, 1.0] and c.data.batch_size == 4
+
+
+def test_synthetic_long_preset_is_the_default_run_longer():
+    c, default = cfg.preset("synthetic-long"), cfg.preset("default")
+    assert _table(c.stages) == _default_stages((8_000, 4_000, 500, 1_000))
+    assert (c.data, c.model, c.reprojection, c.fc_region) == (default.data, default.model, default.reprojection,
+                                                              default.fc_region)
+    assert c.curve_every == 500 and c.checkpoint_every == 500
+
+
+def test_algorithm1_rounds_flow_learning_rate_defaults_to_the_rounds():
+    assert [s.lr for s in cfg.algorithm1(1, 1, 1, 1)] == [2e-4, 2e-4, 2e-5, 2e-5, 2e-5, 2e-5]
+    assert [s.lr for s in cfg.algorithm1(1, 1, 1, 1, lr_flow_round=1e-4)] == [2e-4, 2e-4, 2e-5, 1e-4, 2e-5, 1e-4]
 
 
 def test_loss_weights_default_to_the_paper_stereo_weights():

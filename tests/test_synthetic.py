@@ -117,3 +117,25 @@ def test_bad_arguments():
         render_sequence(0, 1, 32, 64)
     with pytest.raises(ValueError, match="image size"):
         render_sequence(0, 2, 4, 64)
+
+
+def test_flow_statistics_are_relative_to_the_width_over_valid_pixels():
+    from epc.data.synthetic.dataset import flow_statistics
+    flow = torch.zeros(1, 2, 2, 10, dtype=torch.float64)
+    flow[0, 0, 0], flow[0, 1, 0] = 3.0, 4.0          # first row: |f| = 5 px = half the width
+    valid = torch.zeros(1, 1, 2, 10, dtype=torch.bool)
+    valid[0, 0, 0] = True
+    assert flow_statistics(flow, valid) == {"flow_mean_per_width": 0.5, "flow_median_per_width": 0.5,
+                                            "flow_p90_per_width": 0.5}
+    everything = flow_statistics(flow)
+    assert everything["flow_mean_per_width"] == pytest.approx(0.25)
+
+
+def test_world_statistics_count_occluded_and_moving_pixels(tmp_path):
+    from epc.data.synthetic.dataset import world_statistics
+    ds = SyntheticSnippets("train", 1, 4, 32, 64, cache_dir=str(tmp_path))
+    stats = world_statistics(ds)
+    seq = ds.sequences[0]
+    assert stats["moving_fraction"] == pytest.approx(float(seq["moving_mask"][1:3].float().mean()))
+    assert stats["occluded_fraction"] == pytest.approx(float((seq["occlusion"][1:3] > 0.5).float().mean()))
+    assert 0 < stats["flow_median_per_width"] < stats["flow_p90_per_width"]

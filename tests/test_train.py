@@ -256,13 +256,14 @@ def test_kitti_presets_follow_the_paper():
 
 def test_default_run_departs_from_the_paper_only_where_measured():
     # lambda_ds 0.01 (the paper's 1 flattens the mean-normalised disparity), lambda_mc 0 (the short
-    # stage 2's flow is worse than zero flow) and the per-pixel minimum reprojection in stage 1; every
-    # other lambda, alpha_s and learning rate is Algorithm 1's.
+    # stage 2's flow is worse than zero flow), the per-pixel minimum reprojection in stage 1, and in the
+    # rounds' flow stages lambda_fc 0.05 at lr 2e-4 over every non-visible pixel; every other lambda,
+    # alpha_s and learning rate is Algorithm 1's.
     c = cfg.preset("default")
-    assert c.reprojection == "min"
+    assert c.reprojection == "min" and c.fc_region == "occluded_or_out_of_view"
     assert [s.lambdas for s in c.stages[:4]] == [[1, 0, 0.01, 0, 0, 0, 0], [0, 1, 0, 1, 0, 0, 0],
-                                                 [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 0.005]]
-    assert [s.lr for s in c.stages] == [2e-4, 2e-4, 2e-5, 2e-5, 2e-5, 2e-5]
+                                                 [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 0.05]]
+    assert [s.lr for s in c.stages] == [2e-4, 2e-4, 2e-5, 2e-4, 2e-5, 2e-4]
     assert [s.alpha_s for s in c.stages] == [0, 0, 0.01, 0.01, 0.01, 0.01]
 
 

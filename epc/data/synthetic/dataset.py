@@ -46,3 +46,22 @@ class SyntheticSnippets(torch.utils.data.Dataset):
             item["baseline"] = seq["baseline"]
         return item
 
+
+
+def flow_statistics(flow: torch.Tensor, valid: torch.Tensor | None = None) -> dict[str, float]:
+    """Flow magnitude relative to the image width over the valid pixels of (N, 2, H, W) flows (valid:
+    (N, 1, H, W) bool, default all): mean, median and 90th percentile."""
+    magnitude = flow.norm(dim=1, keepdim=True) / flow.shape[-1]
+    values = magnitude[valid] if valid is not None else magnitude.flatten()
+    return {"flow_mean_per_width": float(values.mean()), "flow_median_per_width": float(values.median()),
+            "flow_p90_per_width": float(values.quantile(0.9))}
+
+
+def world_statistics(dataset: SyntheticSnippets) -> dict[str, float]:
+    """What a set of worlds asks of the tasks: the flow statistics of its target -> next flows and the
+    fractions of occluded and of moving pixels (next to KITTI 2015's, docs/results.md)."""
+    flows = torch.stack([dataset[n]["flow_gt"] for n in range(len(dataset))])
+    occluded = torch.stack([dataset[n]["occlusion_gt"] for n in range(len(dataset))]) > 0.5
+    moving = torch.stack([dataset[n]["moving_gt"] for n in range(len(dataset))]) > 0.5
+    return {**flow_statistics(flows), "occluded_fraction": float(occluded.float().mean()),
+            "moving_fraction": float(moving.float().mean())}

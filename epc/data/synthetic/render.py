@@ -423,7 +423,7 @@ def _image(view, lo, colours, building, seed, s):
 
 # ----------------------------------------------------------------------------- sequences
 
-CACHE_VERSION = 3   # part of the cache key: bump whenever the rendered output changes
+CACHE_VERSION = 5   # part of the cache key: bump whenever the rendered output changes
 # Frames rendered at once, on threads (numpy releases the GIL; the output does not depend on it).
 # Measured at 128x416, 2 x 2 supersampling, on an otherwise idle 2-core Intel Xeon: 2 threads 64 frames/s
 # against 48 for 1 (the shading is bound by memory traffic, so not 2x).
@@ -525,6 +525,7 @@ def render_sequence(seed: int, num_frames: int, height: int, width: int, cache_d
     if cache_dir is not None:
         key = hashlib.sha1(repr((seed, num_frames, height, width, sorted(asdict(opts).items()),
                                  CACHE_VERSION)).encode()).hexdigest()[:16]
+        cache_dir = os.path.expanduser(cache_dir)   # "~/.cache/..." is the user's, not a folder named "~"
         path = os.path.join(cache_dir, f"synthetic_{key}.npz")
         if os.path.exists(path):
             with np.load(path) as data:

@@ -3,7 +3,8 @@
 A camera drives along a road (ground plane with lane markings) between building facades at
 varying distances, past parked cars and poles, among independently moving cars, under a far
 sky. Every object is an axis-aligned box (buildings, cars, poles); moving cars translate
-along z at a constant velocity per frame.
+along z at a constant velocity per frame: oncoming ones in the other lane, the others going the
+camera's way and always ahead of it.
 
 World frame: x right, y down, z forward at the start; the ground is y = +1.65 m (KITTI's
 camera height). Camera-to-world poses; intrinsics KITTI-like scaled to the resolution
@@ -29,6 +30,8 @@ class WorldOptions:
 
     speed_range: tuple = (0.5, 1.5)      # metres per frame
     max_yaw_deg: float = 2.5              # gentle turns
+    # 4 (two oncoming): 4% of the pixels on moving cars, against about 9% in KITTI 2015. Closer shares
+    # cost the other tasks at the default run's length (docs/results.md, "The synthetic world").
     num_moving_cars: int = 4
     supersampling: int = 2                # s x s samples per pixel for the images (odd s: the centre one is the GT)
     stereo: bool = True
@@ -88,11 +91,18 @@ def make_world(seed: int, num_frames: int, options: WorldOptions) -> tuple[np.nd
             boxes.append(Box(np.array([x - 0.12, CAMERA_HEIGHT - 5.5, z]), np.array([x + 0.12, CAMERA_HEIGHT, z + 0.24]),
                              np.array([0.55, 0.55, 0.6]), "pole", np.zeros(3)))
             z += rng.uniform(12, 30)
-    for k in range(options.num_moving_cars):   # moving cars: same direction (right lane) or oncoming (left)
-        oncoming = k % 2 == 1
-        x = -LANE_X if oncoming else LANE_X + rng.uniform(-0.3, 0.3)
+    for k in range(options.num_moving_cars):
+        # The first four: same direction in the camera's lane and oncoming in the other, alternately;
+        # the others: traffic ahead in either lane (world motion the HMP must find, at small image motion).
+        oncoming = k < 4 and k % 2 == 1
+        if k < 4:
+            x = -LANE_X if oncoming else LANE_X + rng.uniform(-0.3, 0.3)
+        else:
+            x = (LANE_X if rng.uniform() < 0.5 else -LANE_X) + rng.uniform(-0.3, 0.3)
         z = rng.uniform(10, 45) + (30 if oncoming else 0)
         v = -rng.uniform(0.4, 1.2) if oncoming else rng.uniform(0.2, 1.8)
+        if not oncoming:   # a car going the camera's way keeps ahead of it (its rear 5 m beyond the camera)
+            v = max([v] + [(positions[i, 2] + 5 - z) / i for i in range(1, num_frames)])
         boxes.append(Box(np.array([x - 0.9, CAMERA_HEIGHT - 1.5, z]), np.array([x + 0.9, CAMERA_HEIGHT, z + 4.2]),
                          rng.uniform(0.1, 0.95, 3), "car", np.array([0.0, 0.0, v])))
     return poses, boxes
