@@ -196,8 +196,8 @@ def flow_photometric_terms(I_t: torch.Tensor, sources: Sequence[torch.Tensor], f
                            ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
     """(L_vs(F), L_s(F), [V_t per source]) of one scale, both directions of every source summed: each
     flow warps the other frame onto its own, masked by its own frame's visibility (the splat of the
-    reverse flow). Every flow of the scale goes through one operator call per step (the batch holds
-    the 2 x sources pairs), which at small sizes is most of the speed (numbers as separate calls)."""
+    reverse flow). All 2 x sources flows of the scale go through one call of each operator, batched:
+    the same numbers as one call per flow, in fewer calls (docs/results.md, "The flow stages' step")."""
     S, B = len(sources), I_t.shape[0]
     zero = I_t.new_zeros(())
     flows = torch.cat([*flows_ts, *flows_st])           # starting at t, .., t, s_1, .., s_S

@@ -259,8 +259,8 @@ class OptFlowNet(nn.Module):
                 ) -> list[torch.Tensor] | tuple[list[torch.Tensor], list[torch.Tensor]]:
         """image2 may be a list of S images (a target's sources): the flows to each, along the batch
         ((S*B, 2, h, w), in the order of the list). One pyramid pass over all images and one decoder
-        pass over every pair and direction: the same numbers as separate calls in a fraction of the
-        layer calls (at the default run's size a step is bound by the number of small operations)."""
+        pass over every pair and direction: the same numbers as separate calls in a quarter of the
+        layer calls, which at small sizes is much of a flow step's time (docs/results.md)."""
         others = [image2] if isinstance(image2, torch.Tensor) else list(image2)
         B, S = image1.shape[0], len(others)
         feats = self.features(torch.cat([image1, *others]))

@@ -132,6 +132,15 @@ def test_single_image_writes_depth_only(checkpoint, tmp_path, capsys):
     assert "depth only" in capsys.readouterr().out
 
 
+def write_frames(folder, names, H=32, W=64):
+    """Random frames named `names` (with their extensions) in a new folder."""
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for name in names:
+        cv2.imwrite(str(folder / name), rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
+    return folder
+
+
 def write_video(path, n, H=60, W=100):
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
     assert writer.isOpened()
@@ -164,11 +173,7 @@ def test_stride_and_max_frames_keep_the_original_frame_numbers(checkpoint, tmp_p
                      "--max-frames", "2"]) == 0
     check_outputs(out, ["000000", "000003"], (60, 100))
     assert capsys.readouterr().err == ""   # stopped by --max-frames: no shortfall warning
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for k in range(6):
-        cv2.imwrite(str(folder / f"img_{k:02d}.jpg"), rng.integers(0, 256, (32, 64, 3), dtype=np.uint8))
+    folder = write_frames(tmp_path / "frames", [f"img_{k:02d}.jpg" for k in range(6)])
     out = tmp_path / "folder"
     assert run_main(["--checkpoint", checkpoint, "--input", folder, "--out", out, "--stride", "2",
                      "--max-frames", "2"]) == 0
@@ -197,11 +202,7 @@ def test_a_video_shorter_than_its_header_warns_once(checkpoint, tmp_path, capsys
 
 
 def test_ctrl_c_keeps_the_frames_done_and_their_trajectory(checkpoint, tmp_path, capsys, monkeypatch):
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for k in range(6):
-        cv2.imwrite(str(folder / f"f{k}.png"), rng.integers(0, 256, (32, 64, 3), dtype=np.uint8))
+    folder = write_frames(tmp_path / "frames", [f"f{k}.png" for k in range(6)])
     parse, calls = prediction.parse_motion, []
 
     def interrupted_at_the_third_pair(*args):
@@ -330,11 +331,7 @@ def test_the_moving_mask_is_the_norm_of_m_d_over_the_threshold(checkpoint, tmp_p
         return ParsedMotion(ones, 0.9 * ones, dynamic, dynamic, torch.zeros(B, 2, h, w), ones, ones)
 
     monkeypatch.setattr(prediction, "parse_motion", known_parse)
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    rng = np.random.default_rng(0)
-    for k in range(2):
-        cv2.imwrite(str(frames / f"{k}.png"), rng.integers(0, 256, (32, 64, 3), dtype=np.uint8))
+    frames = write_frames(tmp_path / "frames", ["0.png", "1.png"])
     out = tmp_path / "out"
     assert run_main(["--checkpoint", checkpoint, "--input", frames, "--out", out, "--moving-threshold", "3"]) == 0
     image = cv2.imread(str(frames / "0.png"))
