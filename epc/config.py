@@ -82,6 +82,14 @@ def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_
     return stages
 
 
+def synthetic_schedule(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_flow_round: int
+                       ) -> list[StageConfig]:
+    """Algorithm 1 with the synthetic presets' measured departures (docs/method.md, section 6): lambda_ds
+    0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 0.05."""
+    return algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, ds=0.01, mc=0.0, fc=0.05,
+                      lr_flow_round=2e-4)
+
+
 @dataclass
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
@@ -89,8 +97,7 @@ class TrainConfig:
     # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with measured departures:
     # lambda_ds 0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 0.05
     # (docs/method.md, section 6; numbers in docs/results.md).
-    stages: List[StageConfig] = field(default_factory=lambda: algorithm1(2200, 1000, 70, 200, ds=0.01, mc=0.0, fc=0.05,
-                                                                         lr_flow_round=2e-4))
+    stages: List[StageConfig] = field(default_factory=lambda: synthetic_schedule(2200, 1000, 70, 200))
     # L_vs(D) where no flow exists (stage 1): "min" = per-pixel minimum over the sources (monodepth2),
     # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see
     # epc.losses.rigid_view_synthesis_without_flow.
@@ -120,8 +127,7 @@ def preset(name: str) -> TrainConfig:
     if name == "default":
         return TrainConfig()
     if name == "synthetic-long":
-        return TrainConfig(stages=algorithm1(8_000, 4_000, 500, 1_000, ds=0.01, mc=0.0, fc=0.05, lr_flow_round=2e-4),
-                           checkpoint_every=500, curve_every=500)
+        return TrainConfig(stages=synthetic_schedule(8_000, 4_000, 500, 1_000), checkpoint_every=500, curve_every=500)
     if name in ("kitti-mono", "kitti-stereo"):
         stereo = name == "kitti-stereo"
         data = DataConfig(source="kitti", height=256, width=832, batch_size=4, stereo=stereo, cache_dir=None)

@@ -60,8 +60,9 @@ def flow_statistics(flow: torch.Tensor, valid: torch.Tensor | None = None) -> di
 def world_statistics(dataset: SyntheticSnippets) -> dict[str, float]:
     """What a set of worlds asks of the tasks: the flow statistics of its target -> next flows and the
     fractions of occluded and of moving pixels (next to KITTI 2015's, docs/results.md)."""
-    flows = torch.stack([dataset[n]["flow_gt"] for n in range(len(dataset))])
-    occluded = torch.stack([dataset[n]["occlusion_gt"] for n in range(len(dataset))]) > 0.5
-    moving = torch.stack([dataset[n]["moving_gt"] for n in range(len(dataset))]) > 0.5
+    items = [dataset[n] for n in range(len(dataset))]
+    flows = torch.stack([it["flow_gt"] for it in items])
+    occluded = torch.stack([it["occlusion_gt"] for it in items]) > 0.5
+    moving = torch.stack([it["moving_gt"] for it in items]) > 0.5
     return {**flow_statistics(flows), "occluded_fraction": float(occluded.float().mean()),
             "moving_fraction": float(moving.float().mean())}
