@@ -55,7 +55,10 @@ SANITIZE_COMPILE_ONLY = ["-O1", "-fno-wrapv", "-UNDEBUG", "-D_GLIBCXX_ASSERTIONS
 def compile_flags():
     """(compile flags, link flags)."""
     # -fopenmp: at::parallel_for is inline OpenMP code; without it every kernel runs on one thread.
-    flags = ["-fopenmp", "-fno-math-errno", "-Wall", "-Wno-psabi"]
+    # -fno-trapping-math: no kernel reads floating-point exception flags, and without it GCC
+    # will not turn a comparison-guarded select (a clamp, a mask) into vector code. It changes
+    # no value.
+    flags = ["-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-Wall", "-Wno-psabi"]
     link = ["-fopenmp"]
     if os.environ.get("EPC_SANITIZE") == "1":
         flags += SANITIZE_COMPILE_ONLY + SANITIZE_FLAGS   # -O1: readable stacks, fast enough for tests
