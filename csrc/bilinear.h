@@ -202,6 +202,14 @@ inline typename Lanes<T>::Int floor_lanes(const Simd<T>& x) {
   return f + too_high;  // mask lanes are -1
 }
 
+// What a loop reads of RowTaps: fill() writes only those arrays (writing all of them
+// was about half of a one-channel splat's time).
+enum TapUse : unsigned {
+  kGather = 1,       // corners() and weight: the warp, the splat's value gradient
+  kScatter = 2,      // index, inside and weight: the splat, the warp's input gradient
+  kFlowGradient = 4  // corners(), fx, fy, moves_x, moves_y
+};
+
 // The bilinear taps of the sample points p + flow(p) along one image row.
 // Corners k = 0..3 are (y0,x0), (y0,x1), (y1,x0), (y1,x1).
 template <typename T>
@@ -218,9 +226,22 @@ struct RowTaps {
   std::vector<int32_t> moves_x, moves_y;  // -1 where the sample point follows the flow (not clamped/dropped)
   std::vector<T> valid;           // sample point inside [0,W-1] x [0,H-1]
 
-  explicit RowTaps(int64_t width)
+  // corners() reads pairs of adjacent corners (AVX2 and older, W >= 2) or gathers by index.
+  static constexpr bool kPairs =
+#if defined(__AVX512F__)
+      false;
+#else
+      true;
+#endif
+
+  RowTaps(int64_t width, unsigned uses)
       : W(width), Wv((width + kSimdWidth<T> - 1) / kSimdWidth<T> * kSimdWidth<T>),
-        shifted(Wv, 0), fx(Wv), fy(Wv), moves_x(Wv), moves_y(Wv), valid(Wv) {
+        shifted(Wv, 0), fx(Wv), fy(Wv), moves_x(Wv), moves_y(Wv), valid(Wv),
+        use_corners_((uses & (kGather | kFlowGradient)) != 0),
+        use_pairs_(use_corners_ && kPairs && width >= 2),
+        use_index_((uses & kScatter) != 0 || (use_corners_ && !use_pairs_)),
+        use_weight_((uses & (kGather | kScatter)) != 0),
+        use_fraction_((uses & kFlowGradient) != 0) {
     pair[0].assign(Wv, 0);
     pair[1].assign(Wv, 0);
     for (int k = 0; k < 4; ++k) {
@@ -275,10 +296,12 @@ struct RowTaps {
       const I x0 = floor_lanes<T>(x), y0 = floor_lanes<T>(y);
       const Simd<T> ax = x - __builtin_convertvector(x0, Simd<T>);
       const Simd<T> ay = y - __builtin_convertvector(y0, Simd<T>);
-      store(fx.data() + jb, ax);
-      store(fy.data() + jb, ay);
-      store_lanes(moves_x.data() + jb, __builtin_convertvector(mx & active, I));
-      store_lanes(moves_y.data() + jb, __builtin_convertvector(my & active, I));
+      if (use_fraction_) {
+        store(fx.data() + jb, ax);
+        store(fy.data() + jb, ay);
+        store_lanes(moves_x.data() + jb, __builtin_convertvector(mx & active, I));
+        store_lanes(moves_y.data() + jb, __builtin_convertvector(my & active, I));
+      }
       const I x1 = x0 + 1, y1 = y0 + 1;
       const I inx0 = (x0 >= 0) & (x0 < w32), inx1 = (x1 >= 0) & (x1 < w32);
       const I iny0 = (y0 >= 0) & (y0 < h32), iny1 = (y1 >= 0) & (y1 < h32);
@@ -287,14 +310,17 @@ struct RowTaps {
       const I in[4] = {iny0 & inx0, iny0 & inx1, iny1 & inx0, iny1 & inx1};
       const I offset[4] = {sy0 + sx0, sy0 + sx1, sy1 + sx0, sy1 + sx1};
       const Simd<T> w[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
-      const I px = clamp_lanes(x0, std::max<int32_t>(w32 - 2, 0));
-      store_lanes(pair[0].data() + jb, sy0 + px);
-      store_lanes(pair[1].data() + jb, sy1 + px);
-      store_lanes(shifted.data() + jb, x0 != px);
+      if (use_pairs_) {
+        const I px = clamp_lanes(x0, std::max<int32_t>(w32 - 2, 0));
+        store_lanes(pair[0].data() + jb, sy0 + px);
+        store_lanes(pair[1].data() + jb, sy1 + px);
+        store_lanes(shifted.data() + jb, x0 != px);
+      }
       for (int k = 0; k < 4; ++k) {
-        store_lanes(index[k].data() + jb, offset[k]);
+        if (use_index_) store_lanes(index[k].data() + jb, offset[k]);
         store_lanes(inside[k].data() + jb, in[k]);
-        store(weight[k].data() + jb, __builtin_convertvector(in[k], typename Lanes<T>::Mask) ? w[k] : zero);
+        if (use_weight_)
+          store(weight[k].data() + jb, __builtin_convertvector(in[k], typename Lanes<T>::Mask) ? w[k] : zero);
       }
     }
   }
@@ -307,7 +333,7 @@ struct RowTaps {
   // The four corners' values of one block, 0 where a corner is outside the image.
   void corners(const T* plane, int64_t jb, Simd<T> (&v)[4]) const {
 #if !defined(__AVX512F__)   // AVX-512's masked gathers are faster than pairs of scalar loads
-    if (W >= 2) {
+    if (use_pairs_) {
       using Mask = typename Lanes<T>::Mask;
       const Mask swap = __builtin_convertvector(lanes_at(shifted, jb), Mask);
       for (int r = 0; r < 2; ++r) {
@@ -331,7 +357,7 @@ struct RowTaps {
     return r;
   }
 
- public:
+  bool use_corners_, use_pairs_, use_index_, use_weight_, use_fraction_;
 };
 
 // Offsets into a plane must fit the 32-bit indices of the gathers.
@@ -348,7 +374,7 @@ void gather_planes(const T* src, const T* flow, T* out, T* valid, int64_t B, int
   constexpr int64_t VB = kSimdWidth<T>;
   const int64_t HW = H * W;
   parallel_rows(B * H, (C + 4) * W, [&](int64_t begin, int64_t end) {
-    RowTaps<T> taps(W);
+    RowTaps<T> taps(W, kGather);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / H, i = r % H;
       taps.fill(flow + b * 2 * HW, i, H, border, valid ? valid + b * HW + i * W : nullptr);
@@ -365,6 +391,27 @@ void gather_planes(const T* src, const T* flow, T* out, T* valid, int64_t B, int
       }
     }
   });
+}
+
+// One block of the flow gradient: gx, gy += a * d(bilinear sample)/dx, /dy from the
+// block's four corner values v.
+template <typename T>
+inline void flow_gradient_block(const RowTaps<T>& taps, const Simd<T> (&v)[4], const Simd<T>& a,
+                                int64_t jb, T* gx, T* gy) {
+  const Simd<T> v00 = v[0], v01 = v[1], v10 = v[2], v11 = v[3];
+  const Simd<T> ax = load(taps.fx.data() + jb), ay = load(taps.fy.data() + jb);
+  store(gx + jb, load(gx + jb) + a * ((1 - ay) * (v01 - v00) + ay * (v11 - v10)));
+  store(gy + jb, load(gy + jb) + a * ((1 - ax) * (v10 - v00) + ax * (v11 - v01)));
+}
+
+// A row of the flow gradient (u at gu, v at gu + HW), zero where the point does not move.
+template <typename T>
+inline void store_flow_gradient(const RowTaps<T>& taps, const T* gx, const T* gy, T* gu, int64_t HW) {
+  T* gv = gu + HW;
+  for (int64_t j = 0; j < taps.W; ++j) {
+    gu[j] = taps.moves_x[j] ? gx[j] : T(0);
+    gv[j] = taps.moves_y[j] ? gy[j] : T(0);
+  }
 }
 
 // Without a vector scatter (AVX2 and older): the four corner terms of a block of
@@ -399,20 +446,35 @@ inline void scatter_block(T* plane, const RowTaps<T>& taps, const T* val, int64_
   }
 }
 
+template <typename T>
+void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow, int64_t B, int64_t C,
+                   int64_t H, int64_t W, bool border, T* gathered = nullptr);
+
 // out (B,C,H,W), zero-initialised by the caller: out[b,c,corners of
-// p + flow[b,:,p]] += weight * values[b,c,p].
+// p + flow[b,:,p]] += weight * values[b,c,p]. With `grad_flow` it also writes
+// flow_gradient(values, sampled) there (the warp's backward), from the same taps when
+// one task holds all of a batch item's channels.
 template <typename T>
 void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C, int64_t H,
-                    int64_t W, bool border) {
+                    int64_t W, bool border, const T* sampled = nullptr, T* grad_flow = nullptr) {
+  constexpr int64_t VB = kSimdWidth<T>;
   const int64_t HW = H * W;
-  if (C == 0) return;
   // Enough (b, channel-group) tasks to keep every thread busy; any grouping
   // gives the same bits, since a plane is always filled in pixel order.
   const int64_t groups =
       std::min<int64_t>(C, std::max<int64_t>(1, (2 * at::get_num_threads() + B - 1) / B));
-  const int64_t group_size = (C + groups - 1) / groups;
+  const int64_t group_size = groups > 0 ? (C + groups - 1) / groups : 0;
+  // The flow gradient sums over all channels: split into groups, or with no channel (it is
+  // then 0), it takes its own pass.
+  if (grad_flow && groups != 1) {
+    scatter_planes(values, flow, out, B, C, H, W, border);
+    flow_gradient(values, sampled, flow, grad_flow, B, C, H, W, border);
+    return;
+  }
+  if (C == 0) return;
   at::parallel_for(0, B * groups, 1, [&](int64_t begin, int64_t end) {
-    RowTaps<T> taps(W);
+    RowTaps<T> taps(W, kScatter | (grad_flow ? kFlowGradient : 0u));
+    std::vector<T> gx(grad_flow ? taps.Wv : 0), gy(grad_flow ? taps.Wv : 0);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t b = task / groups, g = task % groups;
       const int64_t c_begin = g * group_size, c_end = std::min(C, c_begin + group_size);
@@ -436,23 +498,39 @@ void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C
               for (int64_t j = 0; j < W; ++j) plane[index[j]] += inside[j] ? weight[j] * val[j] : T(0);
           }
 #else
-          for (int64_t jb = 0; jb < W; jb += kSimdWidth<T>) scatter_block(plane, taps, val, jb, W - jb);
+          for (int64_t jb = 0; jb < W; jb += VB) scatter_block(plane, taps, val, jb, W - jb);
 #endif
         }
+        if (!grad_flow) continue;
+        // As flow_gradient, with a = values: same terms in the same order.
+        std::fill(gx.begin(), gx.end(), T(0));
+        std::fill(gy.begin(), gy.end(), T(0));
+        for (int64_t c = 0; c < C; ++c) {
+          const T* src = sampled + (b * C + c) * HW;
+          const T* arow = values + (b * C + c) * HW + i * W;
+          for (int64_t jb = 0; jb < W; jb += VB) {
+            Simd<T> v[4];
+            taps.corners(src, jb, v);
+            flow_gradient_block(taps, v, load_partial(arow + jb, W - jb), jb, gx.data(), gy.data());
+          }
+        }
+        store_flow_gradient(taps, gx.data(), gy.data(), grad_flow + b * 2 * HW + i * W, HW);
       }
     }
   });
 }
 
 // grad_flow (B,2,H,W) = d/dflow of sum_{c,p} a[b,c,p] * sample(sampled[b,c])(p + flow).
-// Exactly zero wherever the sample point does not follow the flow.
+// Exactly zero wherever the sample point does not follow the flow. With `gathered`
+// (B,C,H,W) it also writes gather_planes(sampled) there from the same taps and corner
+// reads: the splat's backward needs both.
 template <typename T>
 void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow, int64_t B, int64_t C,
-                   int64_t H, int64_t W, bool border) {
+                   int64_t H, int64_t W, bool border, T* gathered) {
   constexpr int64_t VB = kSimdWidth<T>;
   const int64_t HW = H * W;
   parallel_rows(B * H, (C + 4) * W, [&](int64_t begin, int64_t end) {
-    RowTaps<T> taps(W);
+    RowTaps<T> taps(W, kFlowGradient | (gathered ? kGather : 0u));
     std::vector<T> gx(taps.Wv), gy(taps.Wv);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / H, i = r % H;
@@ -462,22 +540,19 @@ void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow, in
       for (int64_t c = 0; c < C; ++c) {
         const T* plane = sampled + (b * C + c) * HW;
         const T* arow = a + (b * C + c) * HW + i * W;
+        T* out = gathered ? gathered + (b * C + c) * HW + i * W : nullptr;
         for (int64_t jb = 0; jb < W; jb += VB) {
           Simd<T> v[4];
           taps.corners(plane, jb, v);
-          const Simd<T> v00 = v[0], v01 = v[1], v10 = v[2], v11 = v[3];
-          const Simd<T> ax = load(taps.fx.data() + jb), ay = load(taps.fy.data() + jb);
-          const Simd<T> weight = load_partial(arow + jb, W - jb);
-          store(gx.data() + jb, load(gx.data() + jb) + weight * ((1 - ay) * (v01 - v00) + ay * (v11 - v10)));
-          store(gy.data() + jb, load(gy.data() + jb) + weight * ((1 - ax) * (v10 - v00) + ax * (v11 - v01)));
+          flow_gradient_block(taps, v, load_partial(arow + jb, W - jb), jb, gx.data(), gy.data());
+          if (out) {   // as gather_planes, same order of terms
+            Simd<T> acc = load(taps.weight[0].data() + jb) * v[0];
+            for (int k = 1; k < 4; ++k) acc += load(taps.weight[k].data() + jb) * v[k];
+            store_partial(out + jb, acc, W - jb);
+          }
         }
       }
-      T* gu = grad_flow + b * 2 * HW + i * W;
-      T* gv = gu + HW;
-      for (int64_t j = 0; j < W; ++j) {
-        gu[j] = taps.moves_x[j] ? gx[j] : T(0);
-        gv[j] = taps.moves_y[j] ? gy[j] : T(0);
-      }
+      store_flow_gradient(taps, gx.data(), gy.data(), grad_flow + b * 2 * HW + i * W, HW);
     }
   });
 }

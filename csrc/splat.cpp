@@ -43,12 +43,12 @@ std::tuple<at::Tensor, at::Tensor> splat_backward(const at::Tensor& grad_out_in,
   AT_DISPATCH_FLOATING_TYPES(values.scalar_type(), "epc::splat_backward", [&] {
     const scalar_t* g = grad_out.data_ptr<scalar_t>();
     const scalar_t* f = flow.data_ptr<scalar_t>();
-    if (need_values)
-      gather_planes(g, f, grad_values.data_ptr<scalar_t>(), static_cast<scalar_t*>(nullptr),
-                    B, C, H, W, /*border=*/false);
-    if (need_flow)
+    scalar_t* gv = need_values ? grad_values.data_ptr<scalar_t>() : nullptr;
+    if (need_flow)   // one pass for both: the value gradient samples grad_out at the same taps
       flow_gradient(values.data_ptr<scalar_t>(), g, f, grad_flow.data_ptr<scalar_t>(), B, C,
-                    H, W, /*border=*/false);
+                    H, W, /*border=*/false, gv);
+    else if (need_values)
+      gather_planes(g, f, gv, static_cast<scalar_t*>(nullptr), B, C, H, W, /*border=*/false);
   });
   return {grad_values, grad_flow};
 }

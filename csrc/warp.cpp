@@ -52,10 +52,12 @@ std::tuple<at::Tensor, at::Tensor> warp_backward(const at::Tensor& grad_y_in,
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::warp_backward", [&] {
     const scalar_t* g = grad_y.data_ptr<scalar_t>();
     const scalar_t* f = flow.data_ptr<scalar_t>();
-    if (need_x) scatter_planes(g, f, grad_x.data_ptr<scalar_t>(), B, C, H, W, border);
-    if (need_flow)
-      flow_gradient(g, x.data_ptr<scalar_t>(), f, grad_flow.data_ptr<scalar_t>(), B, C, H,
-                    W, border);
+    const scalar_t* xs = x.data_ptr<scalar_t>();
+    scalar_t* gf = need_flow ? grad_flow.data_ptr<scalar_t>() : nullptr;
+    if (need_x)   // with the flow gradient from the same taps where it can
+      scatter_planes(g, f, grad_x.data_ptr<scalar_t>(), B, C, H, W, border, xs, gf);
+    else if (need_flow)
+      flow_gradient(g, xs, f, gf, B, C, H, W, border);
   });
   return {grad_x, grad_flow};
 }
