@@ -12,7 +12,10 @@
 // are parallel over rows. Scatters write anywhere in a plane, so they are
 // parallel over (batch, channel-group) planes, each plane filled by one
 // thread in row-major pixel order: no races and a result that does not
-// depend on the thread count.
+// depend on the thread count. Where a backward needs two of the loops at the
+// same taps they share one pass: the splat's two gradients (gather +
+// flow_gradient), and the warp's when a scatter task holds all channels of a
+// batch item (scatter + flow_gradient); the sums are the same either way.
 //
 // The taps of a row are computed once and reused for every channel. They are
 // kept as structure-of-arrays padded to whole SIMD blocks, so the gathers run

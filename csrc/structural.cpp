@@ -22,6 +22,7 @@
 //   it reflects as soon as it is complete.
 #include "common.h"
 
+#include <limits>
 #include <vector>
 
 namespace epc {
@@ -125,8 +126,8 @@ inline A ssim_of(A sx, A sy, A sxx, A syy, A sxy) {
   return n1 * n2 * (A(1) / (d1 * d2));
 }
 
-// NaN stays NaN, as torch.clamp. Two selects that are both always evaluated: a nested
-// ?: would make the second comparison conditional, which keeps GCC from vectorising.
+// NaN stays NaN, as torch.clamp. Two selects, both always evaluated: vector code (with the
+// build's -fno-trapping-math, GCC vectorises comparison-guarded selects).
 inline A clamp01(A v) {
   const A low = v < A(0) ? A(0) : v;
   return low > A(1) ? A(1) : low;
@@ -207,6 +208,7 @@ at::Tensor structural_cost(const at::Tensor& image_in, const at::Tensor& synthes
   const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
   at::Tensor out = at::empty({B, 1, H, W}, x.options());
   if (out.numel() == 0) return out;
+  if (C == 0) return out.fill_(std::numeric_limits<double>::quiet_NaN());   // a mean over no channel
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::structural_cost", [&] {
     structural_forward(x.data_ptr<scalar_t>(), y.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(),
                        B, C, H, W, beta);

@@ -56,6 +56,14 @@ def test_a_nan_spoils_only_the_windows_that_hold_it():
     assert torch.isfinite(grad[finite]).all()
 
 
+def test_no_channels_is_a_mean_over_nothing():
+    # As the reference's mean over an empty channel axis: NaN everywhere, never stale memory.
+    x = torch.rand(2, 0, 5, 6)
+    cost = epc_ops.structural_cost(x, x)
+    assert cost.shape == (2, 1, 5, 6) and torch.isnan(cost).all()
+    assert torch.isnan(reference.structural_cost(x, x)).all()
+
+
 def test_gradient_only_where_asked():
     x, y = torch.rand(1, 2, 5, 6), torch.rand(1, 2, 5, 6)
     g = torch.rand(1, 1, 5, 6)
