@@ -240,9 +240,8 @@ struct RowTaps {
   RowTaps(int64_t width, unsigned uses)
       : W(width), Wv((width + kSimdWidth<T> - 1) / kSimdWidth<T> * kSimdWidth<T>),
         shifted(Wv, 0), fx(Wv), fy(Wv), moves_x(Wv), moves_y(Wv), valid(Wv),
-        use_corners_((uses & (kGather | kFlowGradient)) != 0),
-        use_pairs_(use_corners_ && kPairs && width >= 2),
-        use_index_((uses & kScatter) != 0 || (use_corners_ && !use_pairs_)),
+        use_pairs_(reads_corners(uses) && kPairs && width >= 2),
+        use_index_((uses & kScatter) != 0 || (reads_corners(uses) && !use_pairs_)),
         use_weight_((uses & (kGather | kScatter)) != 0),
         use_fraction_((uses & kFlowGradient) != 0) {
     pair[0].assign(Wv, 0);
@@ -360,13 +359,23 @@ struct RowTaps {
     return r;
   }
 
-  bool use_corners_, use_pairs_, use_index_, use_weight_, use_fraction_;
+  static bool reads_corners(unsigned uses) { return (uses & (kGather | kFlowGradient)) != 0; }
+
+  bool use_pairs_, use_index_, use_weight_, use_fraction_;
 };
 
 // Offsets into a plane must fit the 32-bit indices of the gathers.
 inline void check_plane_size(int64_t H, int64_t W, const char* op) {
   TORCH_CHECK(H * W <= INT32_MAX, op, ": images of more than 2^31 pixels are not supported, got ",
               H, " x ", W);
+}
+
+// The bilinear sample of one block from its four corner values.
+template <typename T>
+inline Simd<T> interpolate(const RowTaps<T>& taps, const Simd<T> (&v)[4], int64_t jb) {
+  Simd<T> acc = load(taps.weight[0].data() + jb) * v[0];
+  for (int k = 1; k < 4; ++k) acc += load(taps.weight[k].data() + jb) * v[k];
+  return acc;
 }
 
 // out (B,C,H,W): out[b,c,p] = bilinear sample of src[b,c] at p + flow[b,:,p].
@@ -387,31 +396,44 @@ void gather_planes(const T* src, const T* flow, T* out, T* valid, int64_t B, int
         for (int64_t jb = 0; jb < W; jb += VB) {
           Simd<T> v[4];
           taps.corners(plane, jb, v);
-          Simd<T> acc = load(taps.weight[0].data() + jb) * v[0];
-          for (int k = 1; k < 4; ++k) acc += load(taps.weight[k].data() + jb) * v[k];
-          store_partial(dst + jb, acc, W - jb);
+          store_partial(dst + jb, interpolate(taps, v, jb), W - jb);
         }
       }
     }
   });
 }
 
-// One block of the flow gradient: gx, gy += a * d(bilinear sample)/dx, /dy from the
-// block's four corner values v.
-template <typename T>
-inline void flow_gradient_block(const RowTaps<T>& taps, const Simd<T> (&v)[4], const Simd<T>& a,
-                                int64_t jb, T* gx, T* gy) {
-  const Simd<T> v00 = v[0], v01 = v[1], v10 = v[2], v11 = v[3];
-  const Simd<T> ax = load(taps.fx.data() + jb), ay = load(taps.fy.data() + jb);
-  store(gx + jb, load(gx + jb) + a * ((1 - ay) * (v01 - v00) + ay * (v11 - v10)));
-  store(gy + jb, load(gy + jb) + a * ((1 - ax) * (v10 - v00) + ax * (v11 - v01)));
-}
-
-// A row of the flow gradient (u at gu, v at gu + HW), zero where the point does not move.
-template <typename T>
-inline void store_flow_gradient(const RowTaps<T>& taps, const T* gx, const T* gy, T* gu, int64_t HW) {
+// Row i of batch item b of the flow gradient (taps filled for it): grad_flow[b,:,i,:] =
+// sum over c of a[b,c] * d(bilinear sample of sampled[b,c])/dx, /dy, zero where the point
+// does not move; gx, gy are scratch rows of taps.Wv. With `gathered` it also writes the
+// bilinear samples of sampled[b,c] there (gather_planes), from the same corner reads
+// (kGathered: a compile-time choice, so the plain flow gradient's loop has no branch).
+template <bool kGathered, typename T>
+inline void flow_gradient_row(const RowTaps<T>& taps, const T* a, const T* sampled, int64_t b,
+                              int64_t i, int64_t C, int64_t HW, T* gx, T* gy, T* grad_flow,
+                              T* gathered) {
+  constexpr int64_t VB = kSimdWidth<T>;
+  const int64_t W = taps.W;
+  std::fill(gx, gx + taps.Wv, T(0));
+  std::fill(gy, gy + taps.Wv, T(0));
+  for (int64_t c = 0; c < C; ++c) {
+    const T* plane = sampled + (b * C + c) * HW;
+    const T* arow = a + (b * C + c) * HW + i * W;
+    T* out = kGathered ? gathered + (b * C + c) * HW + i * W : nullptr;
+    for (int64_t jb = 0; jb < W; jb += VB) {
+      Simd<T> v[4];
+      taps.corners(plane, jb, v);
+      const Simd<T> v00 = v[0], v01 = v[1], v10 = v[2], v11 = v[3];
+      const Simd<T> ax = load(taps.fx.data() + jb), ay = load(taps.fy.data() + jb);
+      const Simd<T> weight = load_partial(arow + jb, W - jb);
+      store(gx + jb, load(gx + jb) + weight * ((1 - ay) * (v01 - v00) + ay * (v11 - v10)));
+      store(gy + jb, load(gy + jb) + weight * ((1 - ax) * (v10 - v00) + ax * (v11 - v01)));
+      if constexpr (kGathered) store_partial(out + jb, interpolate(taps, v, jb), W - jb);
+    }
+  }
+  T* gu = grad_flow + b * 2 * HW + i * W;
   T* gv = gu + HW;
-  for (int64_t j = 0; j < taps.W; ++j) {
+  for (int64_t j = 0; j < W; ++j) {
     gu[j] = taps.moves_x[j] ? gx[j] : T(0);
     gv[j] = taps.moves_y[j] ? gy[j] : T(0);
   }
@@ -504,20 +526,9 @@ void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C
           for (int64_t jb = 0; jb < W; jb += VB) scatter_block(plane, taps, val, jb, W - jb);
 #endif
         }
-        if (!grad_flow) continue;
-        // As flow_gradient, with a = values: same terms in the same order.
-        std::fill(gx.begin(), gx.end(), T(0));
-        std::fill(gy.begin(), gy.end(), T(0));
-        for (int64_t c = 0; c < C; ++c) {
-          const T* src = sampled + (b * C + c) * HW;
-          const T* arow = values + (b * C + c) * HW + i * W;
-          for (int64_t jb = 0; jb < W; jb += VB) {
-            Simd<T> v[4];
-            taps.corners(src, jb, v);
-            flow_gradient_block(taps, v, load_partial(arow + jb, W - jb), jb, gx.data(), gy.data());
-          }
-        }
-        store_flow_gradient(taps, gx.data(), gy.data(), grad_flow + b * 2 * HW + i * W, HW);
+        if (grad_flow)   // as flow_gradient, with a = values
+          flow_gradient_row<false>(taps, values, sampled, b, i, C, HW, gx.data(), gy.data(),
+                                   grad_flow, static_cast<T*>(nullptr));
       }
     }
   });
@@ -530,7 +541,6 @@ void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C
 template <typename T>
 void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow, int64_t B, int64_t C,
                    int64_t H, int64_t W, bool border, T* gathered) {
-  constexpr int64_t VB = kSimdWidth<T>;
   const int64_t HW = H * W;
   parallel_rows(B * H, (C + 4) * W, [&](int64_t begin, int64_t end) {
     RowTaps<T> taps(W, kFlowGradient | (gathered ? kGather : 0u));
@@ -538,24 +548,10 @@ void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow, in
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / H, i = r % H;
       taps.fill(flow + b * 2 * HW, i, H, border, nullptr);
-      std::fill(gx.begin(), gx.end(), T(0));
-      std::fill(gy.begin(), gy.end(), T(0));
-      for (int64_t c = 0; c < C; ++c) {
-        const T* plane = sampled + (b * C + c) * HW;
-        const T* arow = a + (b * C + c) * HW + i * W;
-        T* out = gathered ? gathered + (b * C + c) * HW + i * W : nullptr;
-        for (int64_t jb = 0; jb < W; jb += VB) {
-          Simd<T> v[4];
-          taps.corners(plane, jb, v);
-          flow_gradient_block(taps, v, load_partial(arow + jb, W - jb), jb, gx.data(), gy.data());
-          if (out) {   // as gather_planes, same order of terms
-            Simd<T> acc = load(taps.weight[0].data() + jb) * v[0];
-            for (int k = 1; k < 4; ++k) acc += load(taps.weight[k].data() + jb) * v[k];
-            store_partial(out + jb, acc, W - jb);
-          }
-        }
-      }
-      store_flow_gradient(taps, gx.data(), gy.data(), grad_flow + b * 2 * HW + i * W, HW);
+      if (gathered)
+        flow_gradient_row<true>(taps, a, sampled, b, i, C, HW, gx.data(), gy.data(), grad_flow, gathered);
+      else
+        flow_gradient_row<false>(taps, a, sampled, b, i, C, HW, gx.data(), gy.data(), grad_flow, gathered);
     }
   });
 }
