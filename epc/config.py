@@ -51,6 +51,10 @@ class ModelConfig:
     depth_width: float = 0.25
     motion_width: float = 0.5
     flow_width: float = 0.25
+    # OptFlowNet's cost volume: "dot" (PWC-Net's) or "cosine" (per-pixel unit features; the synthetic
+    # presets', measured in docs/results.md); its initialisation: "he" (NVlabs' PWC-Net) or "pytorch".
+    flow_cost: str = "cosine"
+    flow_init: str = "he"
     max_disp: float = 10.0             # disp = max_disp * sigmoid + min_disp (SfMLearner)
     min_disp: float = 0.01
 
@@ -85,8 +89,9 @@ def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_
 def synthetic_schedule(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_flow_round: int
                        ) -> list[StageConfig]:
     """Algorithm 1 with the synthetic presets' measured departures (docs/method.md, section 6): lambda_ds
-    0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 0.05."""
-    return algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, ds=0.01, mc=0.0, fc=0.05,
+    0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 1 (over every pixel:
+    TrainConfig.fc_region "all")."""
+    return algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, ds=0.01, mc=0.0, fc=1.0,
                       lr_flow_round=2e-4)
 
 
@@ -95,17 +100,18 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with measured departures:
-    # lambda_ds 0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 0.05
+    # lambda_ds 0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 1 over all pixels
     # (docs/method.md, section 6; numbers in docs/results.md).
     stages: List[StageConfig] = field(default_factory=lambda: synthetic_schedule(2200, 1000, 70, 200))
     # L_vs(D) where no flow exists (stage 1): "min" = per-pixel minimum over the sources (monodepth2),
     # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see
     # epc.losses.rigid_view_synthesis_without_flow.
     reprojection: str = "min"
-    # Where L_fc teaches OptFlowNet the rigid flow: "occluded" (1 - V, the paper's formula) or
+    # Where L_fc teaches OptFlowNet the rigid flow: "occluded" (1 - V, the paper's formula),
     # "occluded_or_out_of_view" (also where the rigid match leaves the source, which the paper counts as
-    # non-visible too); see epc.losses.flow_consistency_region.
-    fc_region: str = "occluded_or_out_of_view"
+    # non-visible too) or "all" (the paper's ablation "EPC++ all region"; the synthetic presets'); see
+    # epc.losses.flow_consistency_region.
+    fc_region: str = "all"
     seed: int = 0
     precision: str = "fp32"
     channels_last: bool = True         # networks and their inputs in channels-last (NHWC) memory format
@@ -132,7 +138,8 @@ def preset(name: str) -> TrainConfig:
         stereo = name == "kitti-stereo"
         data = DataConfig(source="kitti", height=256, width=832, batch_size=4, stereo=stereo, cache_dir=None)
         # The paper bounds disparity to (0, 0.3); the synthetic default keeps SfMLearner's 10 sigmoid + 0.01.
-        model = ModelConfig(depth_width=1.0, motion_width=1.0, flow_width=1.0, max_disp=0.3, min_disp=0.0)
+        model = ModelConfig(depth_width=1.0, motion_width=1.0, flow_width=1.0, flow_cost="dot", max_disp=0.3,
+                            min_disp=0.0)
         stages = algorithm1(145_000 if stereo else 180_000, 100_000, 10_000, 30_000, fc=0.02 if stereo else 0.005)
         if stereo:   # the paper's stereo depth stage: l_ds = 1.0, l_dvs = 2.5
             for s in stages:
@@ -369,6 +376,11 @@ def validate(config: TrainConfig) -> TrainConfig:
             raise ValueError(f"config: model.{name} must be a finite number > 0, got {getattr(m, name)}")
     if not (math.isfinite(m.min_disp) and m.min_disp >= 0):
         raise ValueError(f"config: model.min_disp must be a finite number >= 0, got {m.min_disp}")
+    from .models import FLOW_COSTS, FLOW_INITS
+    if m.flow_cost not in FLOW_COSTS:
+        raise ValueError(f"config: model.flow_cost must be one of {FLOW_COSTS}, got {m.flow_cost!r}")
+    if m.flow_init not in FLOW_INITS:
+        raise ValueError(f"config: model.flow_init must be one of {FLOW_INITS}, got {m.flow_init!r}")
     from .losses import FC_REGIONS, REPROJECTIONS
     if config.reprojection not in REPROJECTIONS:
         raise ValueError(f"config: reprojection must be one of {REPROJECTIONS}, got {config.reprojection!r}")

@@ -168,7 +168,7 @@ def needs_source_depth(weights: LossWeights, with_flow: bool) -> bool:
 
 
 REPROJECTIONS = ("min", "inside_mean")
-FC_REGIONS = ("occluded", "occluded_or_out_of_view")
+FC_REGIONS = ("occluded", "occluded_or_out_of_view", "all")
 
 
 def flow_consistency_region(visibility: torch.Tensor, rigid_flow: torch.Tensor, region: str) -> torch.Tensor:
@@ -176,7 +176,10 @@ def flow_consistency_region(visibility: torch.Tensor, rigid_flow: torch.Tensor, 
     backward splat); "occluded_or_out_of_view" = 1 - V * [p_st inside the source]: the pixels the
     rigid flow carries out of the source too. An untrained flow (near zero) splats onto almost every
     pixel, so its V marks few of them occluded (default run after stage 2: 7% of the pixels against
-    24% in the ground truth, 68% of which leave the view), and the paper's region starts nearly empty."""
+    24% in the ground truth, 68% of which leave the view), and the paper's region starts nearly empty.
+    "all" = every pixel, the paper's ablation "EPC++ all region" (its Table of flow variants)."""
+    if region == "all":
+        return torch.ones_like(visibility)
     if region == "occluded":
         return 1 - visibility
     if region == "occluded_or_out_of_view":

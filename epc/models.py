@@ -181,6 +181,17 @@ class FlowDecoder(nn.Module):
         return self.flow(torch.cat([a, b], 1)), b
 
 
+FLOW_COSTS = ("dot", "cosine")
+FLOW_INITS = ("he", "pytorch")
+
+
+def unit_features(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Each pixel's feature vector minus its channel mean, scaled to unit length: the cost volume of
+    two such maps is a cosine similarity in [-1, 1] (then divided by C), whatever a pixel's contrast."""
+    x = x - x.mean(1, keepdim=True)
+    return x / (x.norm(dim=1, keepdim=True) + eps)
+
+
 class OptFlowNet(nn.Module):
     """PWC-Net: 6-level feature pyramid (16, 32, 64, 96, 128, 196 channels; a
     stride-2 conv and a conv per level, leaky ReLU 0.1), cost
@@ -189,6 +200,11 @@ class OptFlowNet(nn.Module):
     pixels of that level), a decoder per level 6..2 and a dilated context
     network (dilations 1, 2, 4, 8, 16, 1; channels 128, 128, 128, 96, 64, 32)
     refining level 2.
+
+    cost "dot" is PWC-Net's (the mean over channels of f1 * f2); "cosine" correlates per-pixel unit
+    features instead (:func:`unit_features`). init "he" draws every convolution from He's normal
+    (fan in, gain of leaky ReLU 0.1; biases zero), as NVlabs' PyTorch PWC-Net does; "pytorch" keeps
+    torch's default. The flow heads start at zero either way.
 
     forward(image1, image2) -> list of 4 flows F_{1->2} (B, 2, H/2^s, W/2^s) in
     pixels of that scale, finest first: levels 2..5 upsampled by 4.
@@ -201,8 +217,13 @@ class OptFlowNet(nn.Module):
     CONTEXT = [(128, 1), (128, 2), (128, 4), (96, 8), (64, 16), (32, 1)]
     MAX_DISPLACEMENT = 4
 
-    def __init__(self, width: float = 1.0) -> None:
+    def __init__(self, width: float = 1.0, cost: str = "dot", init: str = "he") -> None:
         super().__init__()
+        if cost not in FLOW_COSTS:
+            raise ValueError(f"OptFlowNet: cost must be one of {FLOW_COSTS}, got {cost!r}")
+        if init not in FLOW_INITS:
+            raise ValueError(f"OptFlowNet: init must be one of {FLOW_INITS}, got {init!r}")
+        self.cost = cost
         chans = [scaled(c, width) for c in self.PYRAMID]
         self.pyramid = nn.ModuleList()
         cin = 3
@@ -223,6 +244,16 @@ class OptFlowNet(nn.Module):
         # Zero flow at initialisation: with default init every level's random flow increment is
         # doubled by each upsampling, so an untrained PWC-Net starts worse than zero flow (synthetic
         # default run: EPE 9.6 vs 7.2). The heads still get gradients (their inputs are not zero).
+        # He's initialisation keeps the activations' scale through the 10 convolutions down to level 6
+        # and the 5 of each decoder; torch's default shrinks them about 3x a layer (level-2 features
+        # average 0.025), and from there the decoders never learn to read the cost volume: trained on
+        # the rigid flow of both sources, an OptFlowNet at torch's init stays at zero flow while this
+        # one reaches EPE noc 2.2 in 200 steps (docs/results.md, "Why the flow did not learn").
+        if init == "he":
+            for m in self.modules():
+                if isinstance(m, nn.Conv2d):
+                    nn.init.kaiming_normal_(m.weight, a=0.1, nonlinearity="leaky_relu")
+                    nn.init.zeros_(m.bias)
         for head in [d.flow for d in self.decoders] + [self.context[-1]]:
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)
@@ -241,12 +272,14 @@ class OptFlowNet(nn.Module):
         for decoder, level in zip(self.decoders, (6, 5, 4, 3, 2)):
             f1, f2 = feats1[level - 1], feats2[level - 1]
             if flow is None:
-                corr = epc_ops.cost_volume(f1, f2, self.MAX_DISPLACEMENT)
                 inputs = []
             else:
                 flow = resize_flow(flow, f1.shape[2:])
-                corr = epc_ops.cost_volume(f1, epc_ops.warp(f2, flow)[0], self.MAX_DISPLACEMENT)
+                f2 = epc_ops.warp(f2, flow)[0]
                 inputs = [f1, flow]
+            if self.cost == "cosine":
+                f1, f2 = unit_features(f1), unit_features(f2)
+            corr = epc_ops.cost_volume(f1, f2, self.MAX_DISPLACEMENT)
             delta, features = decoder(torch.cat([F.leaky_relu(corr, 0.1)] + inputs, 1))
             flow = delta if flow is None else flow + delta
             if level == 2:

@@ -37,7 +37,7 @@ def build_networks(config: cfg.TrainConfig) -> dict[str, nn.Module]:
     m = config.model
     depth = DepthNet(m.depth_width, m.max_disp, m.min_disp, batch_norm=config.data.stereo,
                      outputs=2 if config.data.stereo else 1)
-    nets = {"depth": depth, "motion": MotionNet(m.motion_width), "flow": OptFlowNet(m.flow_width)}
+    nets = {"depth": depth, "motion": MotionNet(m.motion_width), "flow": OptFlowNet(m.flow_width, m.flow_cost, m.flow_init)}
     if config.channels_last:   # oneDNN's native layout: no reorders around every convolution
         for net in nets.values():
             net.to(memory_format=torch.channels_last)
@@ -87,6 +87,14 @@ def _unreadable(path, error):
     return f"{type(error).__name__}: {first}"
 
 
+def saved_config(data: dict[str, Any]) -> cfg.TrainConfig:
+    """The TrainConfig of a saved run. Runs saved before model.flow_cost existed correlated raw features
+    ("dot"), whatever today's default."""
+    if isinstance(data, dict) and isinstance(data.get("model"), dict) and "flow_cost" not in data["model"]:
+        data = {**data, "model": {**data["model"], "flow_cost": "dot"}}
+    return cfg.from_dict(data)
+
+
 def read_checkpoint(path: str) -> tuple[dict[str, Any], cfg.TrainConfig]:
     """(state saved by save_checkpoint, its TrainConfig); CheckpointError (a ValueError) naming the
     file when it is not one (truncated, corrupt, some other file, a configuration this version
@@ -102,7 +110,7 @@ def read_checkpoint(path: str) -> tuple[dict[str, Any], cfg.TrainConfig]:
         raise CheckpointError(f"{path}: cannot be read as a checkpoint of epc.train (it holds no "
                               f"{' or '.join(missing)})")
     try:
-        return state, cfg.from_dict(state["config"])
+        return state, saved_config(state["config"])
     except (ValueError, TypeError) as e:
         raise CheckpointError(f"{path}: the checkpoint's configuration cannot be read ({e})") from None
 
@@ -177,7 +185,7 @@ def load_weights(path: str, size: Sequence[int] | None = None, device: str | tor
     if not isinstance(state, dict) or state.get("format") != WEIGHTS_FORMAT:
         raise ValueError(f"{path}: not a weights file of python -m epc.export (no format {WEIGHTS_FORMAT!r})")
     try:
-        config = cfg.from_dict(json.loads(state["config"]))
+        config = saved_config(json.loads(state["config"]))
     except (ValueError, TypeError, KeyError) as e:
         raise ValueError(f"{path}: the configuration cannot be read ({e})") from None
     nets = _networks_with(config, state["networks"], path)

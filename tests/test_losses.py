@@ -316,5 +316,6 @@ def test_flow_consistency_region_adds_the_pixels_the_rigid_flow_carries_out_of_v
     expect_wider = expect_paper.clone()
     expect_wider[0, 0, :, :2] = 1.0                     # x + u = -1.5, -0.5 < 0; column 2 lands on 0.5
     torch.testing.assert_close(wider, expect_wider)
+    torch.testing.assert_close(losses.flow_consistency_region(visibility, rigid, "all"), torch.ones(1, 1, H, W))
     with pytest.raises(ValueError, match="fc_region"):
         losses.flow_consistency_region(visibility, rigid, "everywhere")

@@ -3,7 +3,7 @@ import torch
 
 import epc_ops
 from epc import geometry
-from epc.models import DepthNet, MotionNet, OptFlowNet, count_parameters
+from epc.models import DepthNet, MotionNet, OptFlowNet, count_parameters, unit_features
 
 
 def test_paper_configuration_parameter_counts():
@@ -91,3 +91,55 @@ def test_untrained_optflownet_predicts_zero_flow_and_its_heads_learn():
     sum(((f - 1.0) ** 2).mean() for f in flows).backward()
     assert float(net.decoders[-1].flow.weight.grad.abs().max()) > 0
     assert float(net.context[-1].weight.grad.abs().max()) > 0
+
+
+def test_cosine_cost_volume_ignores_each_pixels_contrast_and_offset():
+    # unit_features: a pixel's vector minus its channel mean, at unit length; the cost volume of two
+    # such maps is the cosine of the vectors divided by C: 1 / C where they are equal.
+    torch.manual_seed(0)
+    x = torch.randn(2, 8, 5, 7, dtype=torch.float64)
+    gain, offset = torch.rand(2, 1, 5, 7, dtype=torch.float64) * 10 + 0.1, torch.randn(2, 1, 5, 7, dtype=torch.float64)
+    u = unit_features(x)
+    close = dict(rtol=1e-5, atol=1e-5)   # exact but for the 1e-6 that guards a flat pixel's division
+    torch.testing.assert_close(unit_features(gain * x + offset), u, **close)
+    torch.testing.assert_close(u.norm(dim=1), torch.ones(2, 5, 7, dtype=torch.float64), **close)
+    centre = epc_ops.cost_volume(u, u, 2)[:, 12]
+    torch.testing.assert_close(centre, torch.full_like(centre, 1 / 8), **close)
+    # one pixel against its neighbour to the right: the mean-free cosine, computed by hand
+    a, b = x[0, :, 2, 3] - x[0, :, 2, 3].mean(), x[0, :, 2, 4] - x[0, :, 2, 4].mean()
+    expected = float(a @ b / (a.norm() * b.norm())) / 8
+    assert abs(float(epc_ops.cost_volume(u, u, 2)[0, 13, 2, 3]) - expected) < 1e-6
+
+
+def test_optflownet_cost_volume_choice_changes_the_flow():
+    torch.manual_seed(0)
+    dot = OptFlowNet(width=0.25, cost="dot")
+    cosine = OptFlowNet(width=0.25, cost="cosine")
+    cosine.load_state_dict(dot.state_dict())
+    with torch.no_grad():
+        for p in list(dot.parameters()) + list(cosine.parameters()):
+            p.add_(0.05)   # non-zero heads: the same weights, two cost volumes
+    a, b = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    assert float((dot(a, b)[0] - cosine(a, b)[0]).abs().max()) > 1e-3
+    with pytest.raises(ValueError, match="cost must be one of"):
+        OptFlowNet(cost="l2")
+    with pytest.raises(ValueError, match="init must be one of"):
+        OptFlowNet(init="xavier")
+
+
+def test_he_initialisation_keeps_the_activation_scale():
+    # He's normal: std sqrt(2 / (1 + 0.1^2) / fan_in), biases zero, flow heads zero; torch's default
+    # (uniform, a = sqrt(5)) draws a std of 1 / sqrt(3 fan_in) and shrinks the features level by level.
+    torch.manual_seed(0)
+    net = OptFlowNet(width=0.25, init="he")
+    conv = net.decoders[0].layers[0][0]
+    fan_in = conv.weight[0].numel()
+    assert abs(float(conv.weight.std()) / (2 / 1.01 / fan_in) ** 0.5 - 1) < 0.05
+    assert float(conv.bias.abs().max()) == 0.0
+    assert all(float(h.weight.abs().max()) == 0 for h in [d.flow for d in net.decoders] + [net.context[-1]])
+    image = torch.rand(2, 3, 64, 192)
+    with torch.no_grad():
+        he_level2 = float(net.features(image)[1].std())
+        torch.manual_seed(0)
+        default_level2 = float(OptFlowNet(width=0.25, init="pytorch").features(image)[1].std())
+    assert he_level2 > 3 * default_level2, (he_level2, default_level2)   # 0.23 against 0.05

@@ -15,7 +15,7 @@ import torch
 
 from epc import config as cfg
 from epc import training as train_module
-from epc.runs import save_checkpoint
+from epc.runs import save_checkpoint, saved_config
 from epc.training import NonFiniteLoss, train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -163,6 +163,13 @@ def test_incompatible_checkpoint_is_refused_naming_what_differs(tmp_path):
         train(fewer, str(tmp_path), resume=True, progress=False)
 
 
+def test_a_run_saved_before_the_cost_volume_choice_reads_as_pwc_nets():
+    saved = cfg.to_dict(cfg.preset("default"))
+    del saved["model"]["flow_cost"]
+    assert saved_config(saved).model.flow_cost == "dot"
+    assert saved_config(cfg.to_dict(cfg.preset("default"))).model.flow_cost == "cosine"
+
+
 def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
     (tmp_path / "checkpoint.pt").write_bytes(b"PK\x03\x04 truncated zip")
     with pytest.raises(ValueError, match=r"checkpoint\.pt: cannot be read as a checkpoint of epc\.train"):
@@ -188,6 +195,8 @@ def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
     ("reprojection=average", "reprojection must be one of"),
     ("fc_region=everywhere", "fc_region must be one of"),
     ("model.flow_width=0", "model.flow_width must be a finite number > 0"),
+    ("model.flow_cost=l2", "model.flow_cost must be one of"),
+    ("model.flow_init=xavier", "model.flow_init must be one of"),
     ("image_every=0", "image_every must be >= 1"),
     ("data.stereo=yes", "data.stereo must be true or false"),
     ("data.nonsense=3", "unknown key 'data.nonsense'"),
@@ -252,17 +261,18 @@ def test_kitti_presets_follow_the_paper():
     assert stereo.stages[0].steps == 145_000 and stereo.stages[0].lambdas[0] == 2.5 and stereo.stages[3].lambdas[6] == 0.02
     assert stereo.data.stereo and mono.stages[2].alpha_s == 0.01 and mono.stages[0].alpha_s == 0
     assert mono.stages[0].lambdas == [1, 0, 1, 0, 0, 0, 0] and mono.reprojection == stereo.reprojection == "inside_mean"
+    assert mono.model.flow_cost == stereo.model.flow_cost == "dot"   # PWC-Net's correlation
 
 
 def test_default_run_departs_from_the_paper_only_where_measured():
     # lambda_ds 0.01 (the paper's 1 flattens the mean-normalised disparity), lambda_mc 0 (the short
     # stage 2's flow is worse than zero flow), the per-pixel minimum reprojection in stage 1, and in the
-    # rounds' flow stages lambda_fc 0.05 at lr 2e-4 over every non-visible pixel; every other lambda,
+    # rounds' flow stages lambda_fc 1 at lr 2e-4 over every pixel (the paper's "all region" ablation); every other lambda,
     # alpha_s and learning rate is Algorithm 1's.
     c = cfg.preset("default")
-    assert c.reprojection == "min" and c.fc_region == "occluded_or_out_of_view"
+    assert c.reprojection == "min" and c.fc_region == "all" and c.model.flow_cost == "cosine"
     assert [s.lambdas for s in c.stages[:4]] == [[1, 0, 0.01, 0, 0, 0, 0], [0, 1, 0, 1, 0, 0, 0],
-                                                 [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 0.05]]
+                                                 [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 1.0]]
     assert [s.lr for s in c.stages] == [2e-4, 2e-4, 2e-5, 2e-4, 2e-5, 2e-4]
     assert [s.alpha_s for s in c.stages] == [0, 0, 0.01, 0.01, 0.01, 0.01]
 
