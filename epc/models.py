@@ -245,10 +245,10 @@ class OptFlowNet(nn.Module):
         # doubled by each upsampling, so an untrained PWC-Net starts worse than zero flow (synthetic
         # default run: EPE 9.6 vs 7.2). The heads still get gradients (their inputs are not zero).
         # He's initialisation keeps the activations' scale through the 10 convolutions down to level 6
-        # and the 5 of each decoder; torch's default shrinks them about 3x a layer (level-2 features
-        # average 0.025), and from there the decoders never learn to read the cost volume: trained on
-        # the rigid flow of both sources, an OptFlowNet at torch's init stays at zero flow while this
-        # one reaches EPE noc 2.2 in 200 steps (docs/results.md, "Why the flow did not learn").
+        # and the 5 of each decoder; torch's default shrinks them (level-2 features' std 0.05 against
+        # 0.23), and the decoders never learn to read the cost volume: trained on the rigid flow of
+        # both sources for 200 steps, an OptFlowNet at torch's init stays at zero flow (EPE noc 3.78),
+        # at He's it reaches 2.92, 2.25 with the cosine cost (docs/results.md, "Why the flow did not learn").
         if init == "he":
             for m in self.modules():
                 if isinstance(m, nn.Conv2d):

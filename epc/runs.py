@@ -37,7 +37,8 @@ def build_networks(config: cfg.TrainConfig) -> dict[str, nn.Module]:
     m = config.model
     depth = DepthNet(m.depth_width, m.max_disp, m.min_disp, batch_norm=config.data.stereo,
                      outputs=2 if config.data.stereo else 1)
-    nets = {"depth": depth, "motion": MotionNet(m.motion_width), "flow": OptFlowNet(m.flow_width, m.flow_cost, m.flow_init)}
+    nets = {"depth": depth, "motion": MotionNet(m.motion_width),
+            "flow": OptFlowNet(m.flow_width, m.flow_cost, m.flow_init)}
     if config.channels_last:   # oneDNN's native layout: no reorders around every convolution
         for net in nets.values():
             net.to(memory_format=torch.channels_last)

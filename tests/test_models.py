@@ -98,7 +98,8 @@ def test_cosine_cost_volume_ignores_each_pixels_contrast_and_offset():
     # such maps is the cosine of the vectors divided by C: 1 / C where they are equal.
     torch.manual_seed(0)
     x = torch.randn(2, 8, 5, 7, dtype=torch.float64)
-    gain, offset = torch.rand(2, 1, 5, 7, dtype=torch.float64) * 10 + 0.1, torch.randn(2, 1, 5, 7, dtype=torch.float64)
+    gain = torch.rand(2, 1, 5, 7, dtype=torch.float64) * 10 + 0.1
+    offset = torch.randn(2, 1, 5, 7, dtype=torch.float64)
     u = unit_features(x)
     close = dict(rtol=1e-5, atol=1e-5)   # exact but for the 1e-6 that guards a flat pixel's division
     torch.testing.assert_close(unit_features(gain * x + offset), u, **close)
@@ -143,3 +144,38 @@ def test_he_initialisation_keeps_the_activation_scale():
         torch.manual_seed(0)
         default_level2 = float(OptFlowNet(width=0.25, init="pytorch").features(image)[1].std())
     assert he_level2 > 3 * default_level2, (he_level2, default_level2)   # 0.23 against 0.05
+
+
+def _shifted_pairs(generator, n):
+    """n textures I and the pairs (I(x + 4), I(x + 2)), (I(x + 4), I(x + 6)): true flows +2 and -2 px."""
+    image = torch.nn.functional.interpolate(torch.rand(n, 3, 16, 18, generator=generator), (64, 72), mode="bicubic",
+                                            align_corners=False)
+    target = image[..., 4:68]
+    return torch.cat([target, target]), torch.cat([image[..., 2:66], image[..., 6:70]])
+
+
+@pytest.mark.parametrize("cost, init, learns", [("dot", "pytorch", False), ("cosine", "he", True)])
+def test_optflownet_learns_to_tell_opposite_shifts_apart_only_from_he_init(cost, init, learns):
+    # The same target towards a source shifted one way and one shifted the other: only reading the
+    # cost volume separates them. At torch's initialisation the decoders never learn to, and the
+    # network answers both pairs with one flow (docs/results.md, "Why the flow did not learn").
+    torch.manual_seed(0)
+    generator = torch.Generator().manual_seed(1)
+    net = OptFlowNet(width=0.25, cost=cost, init=init)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    truth = torch.tensor([2.0, 2.0, -2.0, -2.0]).view(4, 1, 1)
+    for _ in range(100):
+        first, second = _shifted_pairs(generator, 2)
+        flows = net(first, second)
+        loss = sum((f[:, 0] - truth * f.shape[-1] / 64).abs()[:, 4:-4, 4:-4].mean() + f[:, 1].abs().mean()
+                   for f in flows)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        u = net(*_shifted_pairs(torch.Generator().manual_seed(99), 2))[0][:, 0, 8:-8, 8:-8]
+    towards, away = float(u[:2].mean()), float(u[2:].mean())
+    if learns:   # +2.1 / -2.3 to -2.7 px, depending on the thread count's rounding
+        assert towards > 1 and away < -1, (towards, away)
+    else:
+        assert abs(towards - away) < 0.05, (towards, away)
