@@ -88,11 +88,15 @@ def _unreadable(path, error):
     return f"{type(error).__name__}: {first}"
 
 
+# What OptFlowNet was before model.flow_cost and model.flow_init existed, whatever today's defaults.
+LEGACY_FLOW_SETTINGS = {"flow_cost": "dot", "flow_init": "pytorch"}
+
+
 def saved_config(data: dict[str, Any]) -> cfg.TrainConfig:
-    """The TrainConfig of a saved run. Runs saved before model.flow_cost existed correlated raw features
-    ("dot"), whatever today's default."""
-    if isinstance(data, dict) and isinstance(data.get("model"), dict) and "flow_cost" not in data["model"]:
-        data = {**data, "model": {**data["model"], "flow_cost": "dot"}}
+    """The TrainConfig of a saved run; a run saved before a setting of LEGACY_FLOW_SETTINGS existed
+    reads as what it ran with."""
+    if isinstance(data, dict) and isinstance(data.get("model"), dict):
+        data = {**data, "model": {**LEGACY_FLOW_SETTINGS, **data["model"]}}
     return cfg.from_dict(data)
 
 

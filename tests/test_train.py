@@ -165,9 +165,11 @@ def test_incompatible_checkpoint_is_refused_naming_what_differs(tmp_path):
 
 def test_a_run_saved_before_the_cost_volume_choice_reads_as_pwc_nets():
     saved = cfg.to_dict(cfg.preset("default"))
-    del saved["model"]["flow_cost"]
-    assert saved_config(saved).model.flow_cost == "dot"
-    assert saved_config(cfg.to_dict(cfg.preset("default"))).model.flow_cost == "cosine"
+    del saved["model"]["flow_cost"], saved["model"]["flow_init"]
+    legacy = saved_config(saved).model
+    assert (legacy.flow_cost, legacy.flow_init) == ("dot", "pytorch")
+    today = saved_config(cfg.to_dict(cfg.preset("default"))).model
+    assert (today.flow_cost, today.flow_init) == ("cosine", "he")
 
 
 def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
