@@ -11,6 +11,7 @@ import pytest
 
 from epc import config as cfg
 from epc import training as train_module
+from epc.protocols.synthetic import scored_pixels
 from epc.runs import build_datasets
 from epc.training import train
 from epc.visualize import CURVE_COLOURS, plot_curves
@@ -44,14 +45,16 @@ def test_eval_json_keeps_every_curve_point(tiny_run):
 
 
 def test_baselines_score_each_class_iou(tiny_run):
-    # The all-static baseline: static IoU = the static pixels' share of all pixels, moving IoU = 0.
+    # The all-static baseline: static IoU = the static pixels' share of the scored pixels (not the sky),
+    # moving IoU = 0.
     config, out, _ = tiny_run
     saved = json.loads((out / "eval.json").read_text())
     test_set = build_datasets(config)[1]
     moving = np.stack([test_set[n]["moving_gt"][0].numpy() > 0.5 for n in range(len(test_set))])
-    assert 0 < moving.sum() < moving.size
+    scored = np.stack([scored_pixels(test_set[n]["depth_gt"][0].numpy()) for n in range(len(test_set))])
+    assert 0 < moving[scored].sum() < scored.sum() < scored.size
     seg = saved["baselines"]["segmentation"]
-    assert seg["iou_static"] == pytest.approx(1 - moving.mean(), abs=1e-12)
+    assert seg["iou_static"] == pytest.approx(1 - moving[scored].mean(), abs=1e-12)
     assert seg["iou_moving"] == 0.0
     assert seg["miou"] == pytest.approx((seg["iou_static"] + seg["iou_moving"]) / 2)
 

@@ -702,10 +702,12 @@ def test_synthetic_baselines_by_hand():
     o = b["odometry"]
     assert o["ate_mean"] == pytest.approx((a + 2 * a + 2 * a) / 3, rel=1e-9)   # 1 + 2 snippets
     assert o["ate_std"] == pytest.approx(a * math.sqrt(2) / 3, rel=1e-9)
-    # All static (nothing predicted moving) against the 0 / 1 moving_gt: [[5, 0], [3, 0]].
+    # All static (nothing predicted moving) against the 0 / 1 moving_gt, on the pixels the depth is scored on
+    # (gt 10, 4 | 20: moving, moving | static): [[1, 0], [2, 0]]. On all 8 pixels it would be [[5, 0], [3, 0]].
     s = b["segmentation"]
-    assert (s["pixel_acc"], s["mean_acc"]) == (5 / 8, 0.5)
-    assert s["miou"] == pytest.approx(5 / 16) and s["fwiou"] == pytest.approx(25 / 64)
+    assert (s["pixel_acc"], s["mean_acc"]) == (pytest.approx(1 / 3), 0.5)
+    assert s["iou_static"] == pytest.approx(1 / 3) and s["iou_moving"] == 0.0
+    assert s["miou"] == pytest.approx(1 / 6) and s["fwiou"] == pytest.approx(1 / 9)
 
 
 def test_synthetic_median_scale_mask():
@@ -784,6 +786,30 @@ def test_synthetic_evaluate_networks_protocol():
     # Odometry: chained T_{i -> i+1}^-1 rebuild the (rotating) trajectory up to scale: ATE 0.
     assert r["odometry"]["ate_mean"] == pytest.approx(0, abs=1e-6)
     assert set(r["segmentation"]) == {"pixel_acc", "mean_acc", "miou", "fwiou", "iou_static", "iou_moving"}
+
+
+def test_synthetic_segmentation_rewards_the_true_depth_flow_and_pose():
+    # The protocol's moving mask from the ground truth itself (both frames' depth, both flows, the true
+    # T_{t->t+1}) on held-out worlds must beat the all-static mask by far; on every pixel it could not as
+    # well: the sky (1000 m, carried with the camera) has ||M_d|| = the camera's step there.
+    from epc.data.synthetic import SyntheticSnippets
+    data = SyntheticSnippets("test", num_sequences=2, frames_per_sequence=8, height=64, width=192)
+    truth, everywhere, static = (ev.ConfusionMatrix(2) for _ in range(3))
+    for n in range(len(data)):
+        item = data[n]
+        seq, i = data.sequences[int(item["sequence"])], int(item["frame"])
+        gt = item["depth_gt"][0].numpy()
+        T = (torch.linalg.inv(seq["poses"][i + 1].double()) @ seq["poses"][i].double()).float()[None]
+        predicted = synthetic_eval.moving_prediction(item["depth_gt"][None], seq["depth"][i + 1][None],
+                                                     item["flow_gt"][None], seq["flow_backward"][i][None], item["K"],
+                                                     T, gt)
+        moving, scored = item["moving_gt"][0].numpy() > 0.5, synthetic_eval.scored_pixels(gt)
+        truth.add(moving, predicted, scored)
+        everywhere.add(moving, predicted)
+        static.add(moving, np.zeros_like(moving), scored)
+    truth, everywhere, static = truth.scores(), everywhere.scores(), static.scores()
+    assert truth["miou"] > static["miou"] + 0.15 and truth["iou_1"] > 0.3       # measured 0.702 / 0.446 vs 0.483
+    assert everywhere["miou"] < truth["miou"] - 0.1                              # measured 0.563
 
 
 def test_ate_5frame_first_position_offset_not_removed():

@@ -9,7 +9,11 @@ benchmarks) and the trivial baselines beside them.
 - odometry: 5-frame snippet ATE of the chained frame-to-frame poses.
 - segmentation: ||M_d|| > metrics.SYNTHETIC_MOVING_THRESHOLD (0.5 m) of the HMP
   (depth median-scaled to metres first, so the threshold is in metres per
-  frame) against the moving objects, scores pooled over pixels.
+  frame) against the moving objects, scores pooled over the pixels that the
+  depth protocol scores (gt < 80 m). The sky is left out: it is rendered at a
+  finite 1000 m that travels with the camera, so even the true depth, flow and
+  pose give it ||M_d|| = the camera's step (about 1 m), and a perfect predictor
+  would mark it moving.
 """
 import math
 from typing import Any
@@ -29,13 +33,31 @@ PROTOCOL = {"depth": f"median scaling, {metrics.MIN_DEPTH:g} < gt < {DEPTH_CAP:g
             "flow": "EPE pooled over pixels (all, non-occluded, occluded)",
             "odometry": "5-frame ATE of chained poses",
             "segmentation": f"HMP ||M_d|| > {metrics.SYNTHETIC_MOVING_THRESHOLD:g} m (depth median-scaled to metres), "
-                            "pooled confusion matrix",
+                            f"pooled confusion matrix over the pixels with {metrics.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m",
             "moving_threshold": metrics.SYNTHETIC_MOVING_THRESHOLD}
 
 
+def scored_pixels(gt: np.ndarray) -> np.ndarray:
+    """The pixels with depth ground truth inside the protocol's range (not the sky): depth and
+    segmentation are scored there."""
+    return (gt > metrics.MIN_DEPTH) & (gt < DEPTH_CAP)
+
+
 def _median_scale(pred, gt):
-    mask = (gt > metrics.MIN_DEPTH) & (gt < DEPTH_CAP)
+    mask = scored_pixels(gt)
     return float(np.median(gt[mask]) / np.median(pred[mask])) if mask.any() else 1.0
+
+
+def moving_prediction(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
+                      K: torch.Tensor, T_next: torch.Tensor, gt_depth: np.ndarray,
+                      threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD) -> np.ndarray:
+    """The protocol's moving mask of one frame, (H, W) bool: the HMP's ||M_d|| > threshold with the
+    depths (1, 1, H, W) and the translation of T_next = T_{t->t+1} (1, 4, 4) median-scaled to the
+    ground truth's metres; flows (1, 2, H, W) t->t+1 and t+1->t, K (3, 3)."""
+    scale = _median_scale(depth_t[0, 0].numpy(), gt_depth)
+    parsed = parse_motion(depth_t * scale, depth_next * scale, flow_ts, flow_st, K[None], _metric_pose(T_next, scale),
+                          0.0)
+    return parsed.moving(threshold)[0, 0].numpy() > 0.5
 
 
 def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: int = 4, max_batches: int | None = None,
@@ -67,10 +89,9 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
             step_poses[(k, i)] = poses[b, 1].numpy()                       # T_{i -> i+1}
             step_poses.setdefault((k, i - 1), invert_transform(poses[b:b + 1, 0])[0].numpy())  # T_{i-1 -> i}
             # Moving objects: the HMP's unexplained motion, depths scaled to metres.
-            scale = _median_scale(depth_t[b, 0].numpy(), gt)
-            parsed = parse_motion(depth_t[b:b + 1] * scale, depth_next[b:b + 1] * scale, flow_ts[b:b + 1],
-                                  flow_st[b:b + 1], item["K"][None], _metric_pose(poses[b:b + 1, 1], scale), 0.0)
-            confusion.add(item["moving_gt"][0].numpy() > 0.5, parsed.moving(moving_threshold)[0, 0].numpy() > 0.5)
+            moving = moving_prediction(depth_t[b:b + 1], depth_next[b:b + 1], flow_ts[b:b + 1], flow_st[b:b + 1],
+                                       item["K"], poses[b:b + 1, 1], gt, moving_threshold)
+            confusion.add(item["moving_gt"][0].numpy() > 0.5, moving, scored_pixels(gt))
     return {
         "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
         "flow": flows.result(),
@@ -157,7 +178,7 @@ def baselines(train_dataset: SyntheticSnippets, test_dataset: SyntheticSnippets)
         depth_acc.add(metrics.eval_depth_kitti(gt, np.full_like(gt, median), median_scaling=False, cap=DEPTH_CAP,
                                                 garg_crop=False))
         flows.add(item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(), np.zeros_like(item["flow_gt"].numpy()))
-        confusion.add(item["moving_gt"][0].numpy() > 0.5, np.zeros_like(gt, dtype=bool))
+        confusion.add(item["moving_gt"][0].numpy() > 0.5, np.zeros_like(gt, dtype=bool), scored_pixels(gt))
     identity = [np.repeat(np.eye(4)[None], seq["poses"].shape[0], 0) for seq in test_dataset.sequences]
     return {
         "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
