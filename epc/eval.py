@@ -28,6 +28,7 @@ from typing import Any
 from . import metrics as ev
 from .protocols.benchmarks import CHECKPOINT_TASKS, NOT_AVAILABLE, TASKS, kitti_raw_root
 from .protocols.files import EvalInputError
+from .protocols.synthetic import SEGMENTATION_INPUTS, segmentation_truth
 from .runs import load_networks, parse_size
 
 
@@ -61,6 +62,13 @@ def _finish(args, result):
             json.dump(result, f, indent=2, allow_nan=True)
         print(f"wrote {args.json}")
     return result
+
+
+def _segmentation_inputs(text: str) -> tuple[str, ...]:
+    try:
+        return segmentation_truth(text.split(","))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,7 +153,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pred-full-image", action="store_true",
                    help="predictions cover the full image (default: the 2:1 centre crop)")
 
-    add("synthetic", "a trained run (--checkpoint RUN_DIR) on its held-out synthetic worlds", "unused", "unused")
+    s = add("synthetic", "a trained run (--checkpoint RUN_DIR) on its held-out synthetic worlds", "unused", "unused")
+    s.add_argument("--truth", type=_segmentation_inputs, default=(), metavar="INPUTS",
+                   help="segmentation only: take these HMP inputs from the ground truth instead of the networks, "
+                        f"comma-separated of {','.join(SEGMENTATION_INPUTS)} (which input limits the moving mask)")
     return p
 
 

@@ -445,6 +445,9 @@ def test_cli_errors_name_the_file_and_unavailable_modes(tmp_path, capsys):
     assert "--checkpoint RUN_DIR" in capsys.readouterr().err
     assert cli.main(["synthetic", "--checkpoint", str(tmp_path / "no_run")]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["synthetic", "--checkpoint", str(tmp_path / "no_run"), "--truth", "depth,speed"])
+    assert "--truth: truth: expected some of depth, pose, flow, got speed" in capsys.readouterr().err
     assert cli.main(["depth", "--gt", str(tmp_path), "--checkpoint", "x.pt"]) == 2
     assert "x.pt: no checkpoint" in capsys.readouterr().err
     assert cli.main(["flow", "--benchmark", "middlebury", "--gt", str(tmp_path), "--checkpoint", "x.pt"]) == 2

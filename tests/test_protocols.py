@@ -800,9 +800,8 @@ def test_synthetic_segmentation_rewards_the_true_depth_flow_and_pose():
         seq, i = data.sequences[int(item["sequence"])], int(item["frame"])
         gt = item["depth_gt"][0].numpy()
         T = (torch.linalg.inv(seq["poses"][i + 1].double()) @ seq["poses"][i].double()).float()[None]
-        predicted = synthetic_eval.moving_prediction(item["depth_gt"][None], seq["depth"][i + 1][None],
-                                                     item["flow_gt"][None], seq["flow_backward"][i][None], item["K"],
-                                                     T, gt)
+        predicted = synthetic_eval.moving_mask(item["depth_gt"][None], seq["depth"][i + 1][None],
+                                               item["flow_gt"][None], seq["flow_backward"][i][None], item["K"], T)
         moving, scored = item["moving_gt"][0].numpy() > 0.5, synthetic_eval.scored_pixels(gt)
         truth.add(moving, predicted, scored)
         everywhere.add(moving, predicted)
@@ -810,6 +809,28 @@ def test_synthetic_segmentation_rewards_the_true_depth_flow_and_pose():
     truth, everywhere, static = truth.scores(), everywhere.scores(), static.scores()
     assert truth["miou"] > static["miou"] + 0.15 and truth["iou_1"] > 0.3       # measured 0.702 / 0.446 vs 0.483
     assert everywhere["miou"] < truth["miou"] - 0.1                              # measured 0.563
+    # evaluate_networks(truth=every input) scores exactly that, whatever the networks say.
+    seg = synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("depth", "pose", "flow"))["segmentation"]
+    assert (seg["miou"], seg["iou_moving"]) == (pytest.approx(truth["miou"], abs=1e-12),
+                                                pytest.approx(truth["iou_1"], abs=1e-12))
+    learned = synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("depth", "flow"))["segmentation"]
+    assert learned["miou"] < truth["miou"] - 0.1             # identity pose: every static pixel moves by the step
+    with pytest.raises(ValueError, match="truth: expected some of depth, pose, flow, got speed"):
+        synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("speed",))
+
+
+class _ConstantNets:
+    """epc.runs.Networks' interface with nothing learned: depth 1, identity poses, zero flow."""
+
+    def depth(self, x):
+        return torch.ones(x.shape[0], 1, *x.shape[2:])
+
+    def flows(self, a, b):
+        zero = torch.zeros(a.shape[0], 2, *a.shape[2:])
+        return zero, zero
+
+    def poses(self, target, prev, nxt):
+        return torch.eye(4, dtype=torch.float64).repeat(target.shape[0], 2, 1, 1)
 
 
 def test_ate_5frame_first_position_offset_not_removed():

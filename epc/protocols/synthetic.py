@@ -16,6 +16,7 @@ benchmarks) and the trivial baselines beside them.
   would mark it moving.
 """
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -48,22 +49,39 @@ def _median_scale(pred, gt):
     return float(np.median(gt[mask]) / np.median(pred[mask])) if mask.any() else 1.0
 
 
-def moving_prediction(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
-                      K: torch.Tensor, T_next: torch.Tensor, gt_depth: np.ndarray,
-                      threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD) -> np.ndarray:
-    """The protocol's moving mask of one frame, (H, W) bool: the HMP's ||M_d|| > threshold with the
-    depths (1, 1, H, W) and the translation of T_next = T_{t->t+1} (1, 4, 4) median-scaled to the
-    ground truth's metres; flows (1, 2, H, W) t->t+1 and t+1->t, K (3, 3)."""
-    scale = _median_scale(depth_t[0, 0].numpy(), gt_depth)
-    parsed = parse_motion(depth_t * scale, depth_next * scale, flow_ts, flow_st, K[None], _metric_pose(T_next, scale),
-                          0.0)
+def moving_mask(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
+                K: torch.Tensor, T_next: torch.Tensor, threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD
+                ) -> np.ndarray:
+    """The protocol's moving mask of one frame, (H, W) bool: the HMP's ||M_d|| > threshold of metric
+    inputs: depths (1, 1, H, W) in metres, flows (1, 2, H, W) t->t+1 and t+1->t, K (3, 3) and
+    T_next = T_{t->t+1} (1, 4, 4) with its translation in metres."""
+    parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, K[None], T_next, 0.0)
     return parsed.moving(threshold)[0, 0].numpy() > 0.5
 
 
+# The segmentation's inputs that `evaluate_networks(truth=...)` can take from the ground truth.
+SEGMENTATION_INPUTS = ("depth", "pose", "flow")
+
+
+def segmentation_truth(names: Sequence[str]) -> tuple[str, ...]:
+    """The names (empty ones dropped), checked against SEGMENTATION_INPUTS (ValueError naming them)."""
+    names = tuple(n for n in names if n)
+    unknown = [n for n in names if n not in SEGMENTATION_INPUTS]
+    if unknown:
+        raise ValueError(f"truth: expected some of {', '.join(SEGMENTATION_INPUTS)}, got {', '.join(unknown)}")
+    return names
+
+
 def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: int = 4, max_batches: int | None = None,
-                      moving_threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD) -> dict[str, dict[str, float]]:
+                      moving_threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD,
+                      truth: Sequence[str] = ()) -> dict[str, dict[str, float]]:
     """All metrics of the networks (an epc.runs.Networks, which puts them in eval mode) on a
-    SyntheticSnippets dataset. Returns the eval.json layout."""
+    SyntheticSnippets dataset. Returns the eval.json layout.
+
+    truth: segmentation inputs (of SEGMENTATION_INPUTS) that the HMP takes from the ground truth
+    instead of the networks (both frames' depth, T_{t->t+1}, both flows), to see which input limits
+    the moving mask; the other tasks are scored as always."""
+    truth = segmentation_truth(truth)
     depth_acc = metrics.MeanAccumulator()
     flows = _FlowSplits()
     confusion = metrics.ConfusionMatrix(2)
@@ -88,9 +106,18 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
             k, i = int(item["sequence"]), int(item["frame"])
             step_poses[(k, i)] = poses[b, 1].numpy()                       # T_{i -> i+1}
             step_poses.setdefault((k, i - 1), invert_transform(poses[b:b + 1, 0])[0].numpy())  # T_{i-1 -> i}
-            # Moving objects: the HMP's unexplained motion, depths scaled to metres.
-            moving = moving_prediction(depth_t[b:b + 1], depth_next[b:b + 1], flow_ts[b:b + 1], flow_st[b:b + 1],
-                                       item["K"], poses[b:b + 1, 1], gt, moving_threshold)
+            # Moving objects: the HMP's unexplained motion, depths and translation scaled to metres.
+            scale = _median_scale(depth_t[b, 0].numpy(), gt)
+            seg = {"depth": (depth_t[b:b + 1] * scale, depth_next[b:b + 1] * scale),
+                   "pose": _metric_pose(poses[b:b + 1, 1], scale), "flow": (flow_ts[b:b + 1], flow_st[b:b + 1])}
+            if truth:
+                seq = dataset.sequences[k]
+                P = seq["poses"].double()
+                true = {"depth": (item["depth_gt"][None], seq["depth"][i + 1][None]),
+                        "pose": (torch.linalg.inv(P[i + 1]) @ P[i]).float()[None],
+                        "flow": (item["flow_gt"][None], seq["flow_backward"][i][None])}
+                seg.update({t: true[t] for t in truth})
+            moving = moving_mask(*seg["depth"], *seg["flow"], item["K"], seg["pose"], moving_threshold)
             confusion.add(item["moving_gt"][0].numpy() > 0.5, moving, scored_pixels(gt))
     return {
         "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
