@@ -111,12 +111,15 @@ def _operator_of(event_name):
 
 
 def profile_scopes(nets: tr.Nets, batch: tr.Batch, stage: cfg.StageConfig, config: cfg.TrainConfig,
-                   optimizer: torch.optim.Optimizer) -> dict[str, float]:
-    """Seconds per profiler scope of one full step: epc::* operators and the loss scopes."""
+                   optimizer: torch.optim.Optimizer) -> tuple[dict[str, float], float]:
+    """(seconds per profiler scope of one full step: epc::* operators and the loss scopes, the
+    wall-clock seconds of that profiled step)."""
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
         full_step(nets, batch, stage, config, optimizer)
+        wall = time.perf_counter() - start
     out = {}
     for event in prof.key_averages():
         name = event.key
@@ -126,7 +129,7 @@ def profile_scopes(nets: tr.Nets, batch: tr.Batch, stage: cfg.StageConfig, confi
             out[key] = out.get(key, 0.0) + event.self_cpu_time_total / 1e6
         elif name.startswith("loss.") or name == "hmp":
             out[f"losses.{name}"] = event.cpu_time_total / 1e6   # forward only: the scopes do not cover autograd
-    return out
+    return out, wall
 
 
 def bench_one(height: int, width: int, precisions: Sequence[str], stages: Sequence[str], repeats: int,
@@ -149,7 +152,7 @@ def bench_one(height: int, width: int, precisions: Sequence[str], stages: Sequen
         trainable = tr.stage_networks(nets, stage)
         # A vanishing learning rate: every step does the optimizer's work without moving the weights far.
         optimizer = tr.make_optimizer(nets, trainable, dataclasses.replace(stage, lr=1e-12))
-        steps, parts, scopes = ({p: [] for p in precisions} for _ in range(3))
+        steps, parts, scopes, profiled = ({p: [] for p in precisions} for _ in range(4))
         for p in precisions:
             full_step(nets, batch, stage, configs[p], optimizer)       # warm-up (oneDNN primitives, pages)
         for _ in range(repeats):
@@ -160,15 +163,19 @@ def bench_one(height: int, width: int, precisions: Sequence[str], stages: Sequen
                 parts[p].append(cut_step(nets, batch, stage, configs[p], optimizer))
         for _ in range(max(1, repeats // 2)):
             for p in precisions:
-                scopes[p].append(profile_scopes(nets, batch, stage, configs[p], optimizer))
+                scope_times, wall = profile_scopes(nets, batch, stage, configs[p], optimizer)
+                scopes[p].append(scope_times)
+                profiled[p].append(wall)
         for p in precisions:
             median = {k: statistics.median(q.get(k, 0.0) for q in parts[p]) for k in parts[p][0]}
             median.update({k: statistics.median(q.get(k, 0.0) for q in scopes[p])
                            for k in sorted(set().union(*scopes[p]))})
             ops = sum(v for k, v in median.items() if k.startswith("op."))
             step = statistics.median(steps[p])
+            # The share is of the profiled steps themselves: against the separately timed steps it
+            # could pass 1 when the machine's speed changed in between.
             results[p]["stages"][key] = {"step": step, "steps": steps[p], "parts": median, "operators": ops,
-                                         "operators_share": ops / step}
+                                         "operators_share": ops / statistics.median(profiled[p])}
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     for r in results.values():
         r["peak_rss_mb"] = peak    # of the process: all precisions at this size
