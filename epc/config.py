@@ -55,6 +55,7 @@ class ModelConfig:
     # presets', measured in docs/results.md); its initialisation: "he" (NVlabs' PWC-Net) or "pytorch".
     flow_cost: str = "cosine"
     flow_init: str = "he"
+    motion_init: str = "he"            # MotionNet's: "he" or "pytorch" (epc.models.MotionNet)
     max_disp: float = 10.0             # disp = max_disp * sigmoid + min_disp (SfMLearner)
     min_disp: float = 0.01
 
@@ -376,11 +377,12 @@ def validate(config: TrainConfig) -> TrainConfig:
             raise ValueError(f"config: model.{name} must be a finite number > 0, got {getattr(m, name)}")
     if not (math.isfinite(m.min_disp) and m.min_disp >= 0):
         raise ValueError(f"config: model.min_disp must be a finite number >= 0, got {m.min_disp}")
-    from .models import FLOW_COSTS, FLOW_INITS
+    from .models import FLOW_COSTS, INITS
     if m.flow_cost not in FLOW_COSTS:
         raise ValueError(f"config: model.flow_cost must be one of {FLOW_COSTS}, got {m.flow_cost!r}")
-    if m.flow_init not in FLOW_INITS:
-        raise ValueError(f"config: model.flow_init must be one of {FLOW_INITS}, got {m.flow_init!r}")
+    for key in ("flow_init", "motion_init"):
+        if getattr(m, key) not in INITS:
+            raise ValueError(f"config: model.{key} must be one of {INITS}, got {getattr(m, key)!r}")
     from .losses import FC_REGIONS, REPROJECTIONS
     if config.reprojection not in REPROJECTIONS:
         raise ValueError(f"config: reprojection must be one of {REPROJECTIONS}, got {config.reprojection!r}")

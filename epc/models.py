@@ -120,6 +120,25 @@ class DepthNet(nn.Module):
         return disparities[::-1]
 
 
+INITS = ("he", "pytorch")   # MotionNet's and OptFlowNet's initialisations
+
+
+def he_init(net: nn.Module, negative_slope: float = 0.0) -> None:
+    """Every convolution of net from He's normal (fan in, the gain of (leaky) ReLU with this
+    negative slope), biases zero: it keeps the activations' scale through deep stacks of
+    convolutions, where torch's default shrinks it by about 0.4 a layer."""
+    for m in net.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, a=negative_slope, nonlinearity="leaky_relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+def _check_init(name, init):
+    if init not in INITS:
+        raise ValueError(f"{name}: init must be one of {INITS}, got {init!r}")
+
+
 class MotionNet(nn.Module):
     """SfMLearner's PoseNet without the explainability decoder.
 
@@ -127,12 +146,17 @@ class MotionNet(nn.Module):
     sources) -> (B, num_sources, 6) poses (tx, ty, tz, rx, ry, rz) of T_{t->s},
     the network output times 0.01. Turn them into matrices with
     :func:`epc.geometry.pose_vec_to_mat`.
+
+    init "he" (:func:`he_init`) or "pytorch" (torch's default, which shrinks the features' std to
+    0.01 at the seventh convolution on a synthetic snippet against 0.16 with He's; trained so, the
+    default run's stage 1 ends at abs_rel 0.298 and ATE 0.038 against 0.258 and 0.028 with He's).
     """
 
     CHANNELS = [(16, 7), (32, 5), (64, 3), (128, 3), (256, 3), (256, 3), (256, 3)]
 
-    def __init__(self, width: float = 1.0, num_sources: int = 2) -> None:
+    def __init__(self, width: float = 1.0, num_sources: int = 2, init: str = "he") -> None:
         super().__init__()
+        _check_init("MotionNet", init)
         self.num_sources = num_sources
         layers, cin = [], 3 * (1 + num_sources)
         for c, k in self.CHANNELS:
@@ -140,6 +164,8 @@ class MotionNet(nn.Module):
             cin = scaled(c, width)
         self.features = nn.Sequential(*layers)
         self.pose = nn.Conv2d(cin, 6 * num_sources, 1)
+        if init == "he":
+            he_init(self)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         check_input_size("MotionNet", frames)
@@ -182,7 +208,6 @@ class FlowDecoder(nn.Module):
 
 
 FLOW_COSTS = ("dot", "cosine")
-FLOW_INITS = ("he", "pytorch")
 
 
 def unit_features(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
@@ -221,8 +246,7 @@ class OptFlowNet(nn.Module):
         super().__init__()
         if cost not in FLOW_COSTS:
             raise ValueError(f"OptFlowNet: cost must be one of {FLOW_COSTS}, got {cost!r}")
-        if init not in FLOW_INITS:
-            raise ValueError(f"OptFlowNet: init must be one of {FLOW_INITS}, got {init!r}")
+        _check_init("OptFlowNet", init)
         self.cost = cost
         chans = [scaled(c, width) for c in self.PYRAMID]
         self.pyramid = nn.ModuleList()
@@ -250,10 +274,7 @@ class OptFlowNet(nn.Module):
         # both sources for 200 steps, an OptFlowNet at torch's init stays at zero flow (EPE noc 3.78),
         # at He's it reaches 2.92, 2.25 with the cosine cost (docs/results.md, "Why the flow did not learn").
         if init == "he":
-            for m in self.modules():
-                if isinstance(m, nn.Conv2d):
-                    nn.init.kaiming_normal_(m.weight, a=0.1, nonlinearity="leaky_relu")
-                    nn.init.zeros_(m.bias)
+            he_init(self, 0.1)
         for head in [d.flow for d in self.decoders] + [self.context[-1]]:
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)

@@ -37,7 +37,7 @@ def build_networks(config: cfg.TrainConfig) -> dict[str, nn.Module]:
     m = config.model
     depth = DepthNet(m.depth_width, m.max_disp, m.min_disp, batch_norm=config.data.stereo,
                      outputs=2 if config.data.stereo else 1)
-    nets = {"depth": depth, "motion": MotionNet(m.motion_width),
+    nets = {"depth": depth, "motion": MotionNet(m.motion_width, init=m.motion_init),
             "flow": OptFlowNet(m.flow_width, m.flow_cost, m.flow_init)}
     if config.channels_last:   # oneDNN's native layout: no reorders around every convolution
         for net in nets.values():
@@ -88,15 +88,15 @@ def _unreadable(path, error):
     return f"{type(error).__name__}: {first}"
 
 
-# What OptFlowNet was before model.flow_cost and model.flow_init existed, whatever today's defaults.
-LEGACY_FLOW_SETTINGS = {"flow_cost": "dot", "flow_init": "pytorch"}
+# What the networks were before model.flow_cost, flow_init and motion_init existed, whatever today's defaults.
+LEGACY_MODEL_SETTINGS = {"flow_cost": "dot", "flow_init": "pytorch", "motion_init": "pytorch"}
 
 
 def saved_config(data: dict[str, Any]) -> cfg.TrainConfig:
-    """The TrainConfig of a saved run; a run saved before a setting of LEGACY_FLOW_SETTINGS existed
+    """The TrainConfig of a saved run; a run saved before a setting of LEGACY_MODEL_SETTINGS existed
     reads as what it ran with."""
     if isinstance(data, dict) and isinstance(data.get("model"), dict):
-        data = {**data, "model": {**LEGACY_FLOW_SETTINGS, **data["model"]}}
+        data = {**data, "model": {**LEGACY_MODEL_SETTINGS, **data["model"]}}
     return cfg.from_dict(data)
 
 

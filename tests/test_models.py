@@ -146,6 +146,25 @@ def test_he_initialisation_keeps_the_activation_scale():
     assert he_level2 > 3 * default_level2, (he_level2, default_level2)   # 0.23 against 0.05
 
 
+def test_motionnet_he_initialisation_keeps_the_feature_scale():
+    # He's normal for ReLU: std sqrt(2 / fan_in), biases zero. Through MotionNet's seven stride-2
+    # convolutions torch's default leaves features a tenth of He's or less (0.01 against 0.16 on a
+    # synthetic snippet): its poses then hardly depend on the input at the start.
+    torch.manual_seed(0)
+    net = MotionNet(width=0.5, init="he")
+    conv = net.features[3][0]
+    assert abs(float(conv.weight.std()) / (2 / conv.weight[0].numel()) ** 0.5 - 1) < 0.05
+    assert float(conv.bias.abs().max()) == 0.0 and float(net.pose.bias.abs().max()) == 0.0
+    frames = torch.rand(2, 9, 64, 192)
+    with torch.no_grad():
+        he_last = float(net.features(frames).std())
+        torch.manual_seed(0)
+        default_last = float(MotionNet(width=0.5, init="pytorch").features(frames).std())
+    assert he_last > 5 * default_last, (he_last, default_last)
+    with pytest.raises(ValueError, match="MotionNet: init must be one of"):
+        MotionNet(init="xavier")
+
+
 def _shifted_pairs(generator, n):
     """n textures I and the pairs (I(x + 4), I(x + 2)), (I(x + 4), I(x + 6)): true flows +2 and -2 px."""
     image = torch.nn.functional.interpolate(torch.rand(n, 3, 16, 18, generator=generator), (64, 72), mode="bicubic",

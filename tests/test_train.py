@@ -165,11 +165,11 @@ def test_incompatible_checkpoint_is_refused_naming_what_differs(tmp_path):
 
 def test_a_run_saved_before_the_cost_volume_choice_reads_as_pwc_nets():
     saved = cfg.to_dict(cfg.preset("default"))
-    del saved["model"]["flow_cost"], saved["model"]["flow_init"]
+    del saved["model"]["flow_cost"], saved["model"]["flow_init"], saved["model"]["motion_init"]
     legacy = saved_config(saved).model
-    assert (legacy.flow_cost, legacy.flow_init) == ("dot", "pytorch")
+    assert (legacy.flow_cost, legacy.flow_init, legacy.motion_init) == ("dot", "pytorch", "pytorch")
     today = saved_config(cfg.to_dict(cfg.preset("default"))).model
-    assert (today.flow_cost, today.flow_init) == ("cosine", "he")
+    assert (today.flow_cost, today.flow_init, today.motion_init) == ("cosine", "he", "he")
 
 
 def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
@@ -199,6 +199,7 @@ def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
     ("model.flow_width=0", "model.flow_width must be a finite number > 0"),
     ("model.flow_cost=l2", "model.flow_cost must be one of"),
     ("model.flow_init=xavier", "model.flow_init must be one of"),
+    ("model.motion_init=xavier", "model.motion_init must be one of"),
     ("image_every=0", "image_every must be >= 1"),
     ("data.stereo=yes", "data.stereo must be true or false"),
     ("data.nonsense=3", "unknown key 'data.nonsense'"),
