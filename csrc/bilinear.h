@@ -210,7 +210,8 @@ inline typename Lanes<T>::Int floor_lanes(const Simd<T>& x) {
 enum TapUse : unsigned {
   kGather = 1,       // corners() and weight: the warp, the splat's value gradient
   kScatter = 2,      // index, inside and weight: the splat, the warp's input gradient
-  kFlowGradient = 4  // corners(), fx, fy, moves_x, moves_y
+  kFlowGradient = 4, // corners(), fx, fy, moves_x, moves_y
+  kPixelMajor = 8    // index, inside and weight, corners read by index (pixel_major.h)
 };
 
 // The bilinear taps of the sample points p + flow(p) along one image row.
@@ -240,9 +241,9 @@ struct RowTaps {
   RowTaps(int64_t width, unsigned uses)
       : W(width), Wv((width + kSimdWidth<T> - 1) / kSimdWidth<T> * kSimdWidth<T>),
         shifted(Wv, 0), fx(Wv), fy(Wv), moves_x(Wv), moves_y(Wv), valid(Wv),
-        use_pairs_(reads_corners(uses) && kPairs && width >= 2),
-        use_index_((uses & kScatter) != 0 || (reads_corners(uses) && !use_pairs_)),
-        use_weight_((uses & (kGather | kScatter)) != 0),
+        use_pairs_(reads_corners(uses) && (uses & kPixelMajor) == 0 && kPairs && width >= 2),
+        use_index_((uses & (kScatter | kPixelMajor)) != 0 || (reads_corners(uses) && !use_pairs_)),
+        use_weight_((uses & (kGather | kScatter | kPixelMajor)) != 0),
         use_fraction_((uses & kFlowGradient) != 0) {
     pair[0].assign(Wv, 0);
     pair[1].assign(Wv, 0);
@@ -482,7 +483,6 @@ void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow, in
 template <typename T>
 void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C, int64_t H,
                     int64_t W, bool border, const T* sampled = nullptr, T* grad_flow = nullptr) {
-  constexpr int64_t VB = kSimdWidth<T>;
   const int64_t HW = H * W;
   // Enough (b, channel-group) tasks to keep every thread busy; any grouping
   // gives the same bits, since a plane is always filled in pixel order.
@@ -523,7 +523,7 @@ void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C
               for (int64_t j = 0; j < W; ++j) plane[index[j]] += inside[j] ? weight[j] * val[j] : T(0);
           }
 #else
-          for (int64_t jb = 0; jb < W; jb += VB) scatter_block(plane, taps, val, jb, W - jb);
+          for (int64_t jb = 0; jb < W; jb += kSimdWidth<T>) scatter_block(plane, taps, val, jb, W - jb);
 #endif
         }
         if (grad_flow)   // as flow_gradient, with a = values

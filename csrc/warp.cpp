@@ -1,5 +1,5 @@
 // Bilinear backward warp (docs/operators.md, "warp"): y = x sampled at p + flow(p).
-#include "bilinear.h"
+#include "pixel_major.h"
 
 namespace epc {
 namespace {
@@ -28,6 +28,14 @@ std::tuple<at::Tensor, at::Tensor> warp(const at::Tensor& x_in, const at::Tensor
   at::Tensor valid = at::empty({B, 1, H, W}, x.options());
   if (B * H * W == 0) return {y, valid};
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::warp", [&] {
+    if (C >= kPixelMajorMinChannels) {
+      const int64_t Cp = padded_channels<scalar_t>(C);
+      scalar_t* xt = scratch<scalar_t>(0, B * H * W * Cp);
+      to_pixel_major(x.data_ptr<scalar_t>(), xt, B, C, H * W, Cp);
+      gather_pixel_major(xt, flow.data_ptr<scalar_t>(), y.data_ptr<scalar_t>(),
+                         valid.data_ptr<scalar_t>(), B, C, Cp, H, W, border);
+      return;
+    }
     gather_planes(x.data_ptr<scalar_t>(), flow.data_ptr<scalar_t>(),
                   y.data_ptr<scalar_t>(), valid.data_ptr<scalar_t>(), B, C, H, W, border);
   });
@@ -46,7 +54,8 @@ std::tuple<at::Tensor, at::Tensor> warp_backward(const at::Tensor& grad_y_in,
   const at::Tensor x = x_in.contiguous(), flow = flow_in.contiguous();
   const at::Tensor grad_y = grad_y_in.contiguous();
   const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
-  at::Tensor grad_x = need_x ? at::zeros_like(x) : no_grad_placeholder(x);
+  const bool pixel_major = C >= kPixelMajorMinChannels;
+  at::Tensor grad_x = !need_x ? no_grad_placeholder(x) : pixel_major ? at::empty_like(x) : at::zeros_like(x);
   at::Tensor grad_flow = need_flow ? at::empty_like(flow) : no_grad_placeholder(flow);
   if (B * H * W == 0) return {grad_x, grad_flow};
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "epc::warp_backward", [&] {
@@ -54,6 +63,22 @@ std::tuple<at::Tensor, at::Tensor> warp_backward(const at::Tensor& grad_y_in,
     const scalar_t* f = flow.data_ptr<scalar_t>();
     const scalar_t* xs = x.data_ptr<scalar_t>();
     scalar_t* gf = need_flow ? grad_flow.data_ptr<scalar_t>() : nullptr;
+    if (pixel_major) {
+      const int64_t HW = H * W, Cp = padded_channels<scalar_t>(C), n = B * HW * Cp;
+      scalar_t* gt = scratch<scalar_t>(0, n);
+      to_pixel_major(g, gt, B, C, HW, Cp);
+      scalar_t* xt = need_flow ? scratch<scalar_t>(2, n) : nullptr;
+      if (need_flow) to_pixel_major(xs, xt, B, C, HW, Cp);
+      if (need_x) {   // with the flow gradient from the same taps where it can
+        scalar_t* sums = scratch<scalar_t>(1, n);
+        std::fill(sums, sums + n, scalar_t(0));
+        scatter_pixel_major(gt, f, sums, B, C, Cp, H, W, border, xt, gf);
+        to_plane_major(sums, grad_x.data_ptr<scalar_t>(), B, C, HW, Cp);
+      } else if (need_flow) {
+        flow_gradient_pixel_major(gt, xt, f, gf, B, C, Cp, H, W, border);
+      }
+      return;
+    }
     if (need_x)   // with the flow gradient from the same taps where it can
       scatter_planes(g, f, grad_x.data_ptr<scalar_t>(), B, C, H, W, border, xs, gf);
     else if (need_flow)

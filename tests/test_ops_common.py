@@ -8,7 +8,9 @@ from conftest import LAYOUTS, assert_close, layout_view, strided_variants
 from op_specs import SPEC_IDS, SPECS, adversarial, differentiable_outputs, outputs
 
 DTYPES = [torch.float32, torch.float64]
-SHAPES = [(2, 3, 7, 9), (1, 1, 5, 6), (2, 4, 1, 7), (2, 4, 6, 1), (1, 2, 17, 35)]
+# 9 and 33 channels: the warp's pixel-major loops (from 8 channels), with padding channels.
+SHAPES = [(2, 3, 7, 9), (1, 1, 5, 6), (2, 4, 1, 7), (2, 4, 6, 1), (1, 2, 17, 35), (2, 9, 7, 10), (1, 33, 4, 5)]
+CHANNELS = [3, 9]   # below and above the warp's pixel-major threshold
 parametrize_specs = pytest.mark.parametrize("spec", SPECS, ids=SPEC_IDS)
 
 
@@ -41,8 +43,9 @@ def test_forward_and_gradients_match_reference(spec, dtype, shape):
 
 @parametrize_specs
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
-def test_non_contiguous_inputs(spec, dtype):
-    args = spec.make(2, 3, 6, 8, dtype)
+@pytest.mark.parametrize("C", CHANNELS)
+def test_non_contiguous_inputs(spec, dtype, C):
+    args = spec.make(2, C, 6, 8, dtype)
     expected = outputs(spec.call_ref(*args))
     for index, arg in enumerate(args):
         if arg.dim() == 4:
@@ -64,8 +67,9 @@ def test_non_contiguous_inputs(spec, dtype):
 
 
 @parametrize_specs
-def test_gradcheck_float64(spec):
-    args = _with_grad(spec.make(2, 2, 5, 6, torch.float64), spec)
+@pytest.mark.parametrize("C", [2, 9])
+def test_gradcheck_float64(spec, C):
+    args = _with_grad(spec.make(2, C, 5, 6, torch.float64), spec)
 
     def fn(*tensors):
         return differentiable_outputs(spec, spec.call(*tensors))
@@ -85,11 +89,12 @@ def test_opcheck(spec):
 
 @parametrize_specs
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
-def test_bitwise_identical_for_1_and_2_threads_and_across_runs(spec, dtype, threads):
+@pytest.mark.parametrize("C", [5, 9])
+def test_bitwise_identical_for_1_and_2_threads_and_across_runs(spec, dtype, threads, C):
     # 2 x 48 rows of 64 pixels: more rows than the smallest chunk (grain) of every kernel's
     # parallel loop, so that 2 threads really split each of them (at (2, 5, 24, 40), warp's
     # gathers and both rigid-flow kernels ran as one chunk, and the test compared nothing).
-    args = spec.make(2, 5, 48, 64, dtype)
+    args = spec.make(2, C, 48, 64, dtype)
     results = []
     for n in (1, 2, 2):
         threads(n)
@@ -184,7 +189,8 @@ def _output_gradient(out, layout, generator):
 @parametrize_specs
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
-    B=st.integers(0, 3), C=st.integers(0, 4), H=st.integers(0, 9), W=st.integers(0, 20),
+    B=st.integers(0, 3), C=st.one_of(st.integers(0, 4), st.sampled_from([8, 9, 13])), H=st.integers(0, 9),
+    W=st.integers(0, 20),
     dtype=st.sampled_from(DTYPES),
     magnitude=st.sampled_from([0.0, 1e-30, 0.5, 3.0, 40.0, 1e6, 1e30]),
     specials=st.booleans(),
