@@ -56,6 +56,8 @@ class ModelConfig:
     flow_cost: str = "cosine"
     flow_init: str = "he"
     motion_init: str = "he"            # MotionNet's: "he" or "pytorch" (epc.models.MotionNet)
+    # DepthNet's: "pytorch" or "he" (but the disparity heads; measured, not kept: docs/results.md)
+    depth_init: str = "pytorch"
     max_disp: float = 10.0             # disp = max_disp * sigmoid + min_disp (SfMLearner)
     min_disp: float = 0.01
 
@@ -380,7 +382,7 @@ def validate(config: TrainConfig) -> TrainConfig:
     from .models import FLOW_COSTS, INITS
     if m.flow_cost not in FLOW_COSTS:
         raise ValueError(f"config: model.flow_cost must be one of {FLOW_COSTS}, got {m.flow_cost!r}")
-    for key in ("flow_init", "motion_init"):
+    for key in ("flow_init", "motion_init", "depth_init"):
         if getattr(m, key) not in INITS:
             raise ValueError(f"config: model.{key} must be one of {INITS}, got {getattr(m, key)!r}")
     from .losses import FC_REGIONS, REPROJECTIONS

@@ -55,6 +55,27 @@ class ConvBlock(nn.Sequential):
         super().__init__(*layers)
 
 
+INITS = ("he", "pytorch")   # the networks' initialisations
+
+
+def he_init(net: nn.Module, negative_slope: float = 0.0) -> None:
+    """Every convolution of net from He's normal (fan in, the gain of (leaky) ReLU with this
+    negative slope), biases zero: it keeps the activations' scale through deep stacks of
+    convolutions, where torch's default shrinks it by about 0.4 a layer."""
+    for m in net.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+            # A transposed convolution's weight is (in, out, k, k): torch's "fan_out" counts its inputs.
+            mode = "fan_out" if isinstance(m, nn.ConvTranspose2d) else "fan_in"
+            nn.init.kaiming_normal_(m.weight, a=negative_slope, mode=mode, nonlinearity="leaky_relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+def _check_init(name, init):
+    if init not in INITS:
+        raise ValueError(f"{name}: init must be one of {INITS}, got {init!r}")
+
+
 class DepthNet(nn.Module):
     """DispNet-style VGG encoder-decoder: image -> disparity at 4 scales.
 
@@ -69,6 +90,11 @@ class DepthNet(nn.Module):
     paper's stereo setting). ``outputs=2``: left and right disparities from
     the left image (left-right consistency for stereo training).
 
+    init "pytorch" (torch's default) or "he" (:func:`he_init` on every convolution but the
+    disparity heads, which keep torch's: at He's scale their sigmoids start saturated, and the
+    default run's stage 1 ended at abs_rel 0.389). With "he" the default run's stage 1 ends at
+    abs_rel 0.251 (0.258 with torch's), the whole run at 0.262 and mIoU 0.217 (0.258, 0.239).
+
     forward(image (B, 3, H, W)) -> list of 4 disparities (B, outputs, H/2^s, W/2^s), finest first.
     """
 
@@ -76,8 +102,9 @@ class DepthNet(nn.Module):
     DECODER = [512, 512, 256, 128, 64, 32, 16]
 
     def __init__(self, width: float = 1.0, max_disp: float = 10.0, min_disp: float = 0.01, batch_norm: bool = False,
-                 outputs: int = 1) -> None:
+                 outputs: int = 1, init: str = "pytorch") -> None:
         super().__init__()
+        _check_init("DepthNet", init)
         self.max_disp, self.min_disp, self.outputs = max_disp, min_disp, outputs
         enc = [scaled(c, width) for c, _ in self.ENCODER]
         dec = [scaled(c, width) for c in self.DECODER]
@@ -98,6 +125,9 @@ class DepthNet(nn.Module):
             if level >= 3:
                 self.predict.append(nn.Conv2d(cout, outputs, 3, 1, 1))
             cin = cout
+        if init == "he":
+            for part in (self.encoder, self.upconvs, self.iconvs):
+                he_init(part)
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
         check_input_size("DepthNet", image)
@@ -118,25 +148,6 @@ class DepthNet(nn.Module):
                 disp = self.max_disp * torch.sigmoid(self.predict[level - 3](x)) + self.min_disp
                 disparities.append(disp)
         return disparities[::-1]
-
-
-INITS = ("he", "pytorch")   # MotionNet's and OptFlowNet's initialisations
-
-
-def he_init(net: nn.Module, negative_slope: float = 0.0) -> None:
-    """Every convolution of net from He's normal (fan in, the gain of (leaky) ReLU with this
-    negative slope), biases zero: it keeps the activations' scale through deep stacks of
-    convolutions, where torch's default shrinks it by about 0.4 a layer."""
-    for m in net.modules():
-        if isinstance(m, nn.Conv2d):
-            nn.init.kaiming_normal_(m.weight, a=negative_slope, nonlinearity="leaky_relu")
-            if m.bias is not None:
-                nn.init.zeros_(m.bias)
-
-
-def _check_init(name, init):
-    if init not in INITS:
-        raise ValueError(f"{name}: init must be one of {INITS}, got {init!r}")
 
 
 class MotionNet(nn.Module):

@@ -36,7 +36,7 @@ WEIGHTS_FORMAT = "epc-weights-1"
 def build_networks(config: cfg.TrainConfig) -> dict[str, nn.Module]:
     m = config.model
     depth = DepthNet(m.depth_width, m.max_disp, m.min_disp, batch_norm=config.data.stereo,
-                     outputs=2 if config.data.stereo else 1)
+                     outputs=2 if config.data.stereo else 1, init=m.depth_init)
     nets = {"depth": depth, "motion": MotionNet(m.motion_width, init=m.motion_init),
             "flow": OptFlowNet(m.flow_width, m.flow_cost, m.flow_init)}
     if config.channels_last:   # oneDNN's native layout: no reorders around every convolution
@@ -88,8 +88,8 @@ def _unreadable(path, error):
     return f"{type(error).__name__}: {first}"
 
 
-# What the networks were before model.flow_cost, flow_init and motion_init existed, whatever today's defaults.
-LEGACY_MODEL_SETTINGS = {"flow_cost": "dot", "flow_init": "pytorch", "motion_init": "pytorch"}
+# What the networks were before model.flow_cost and the *_init settings existed, whatever today's defaults.
+LEGACY_MODEL_SETTINGS = {"flow_cost": "dot", "flow_init": "pytorch", "motion_init": "pytorch", "depth_init": "pytorch"}
 
 
 def saved_config(data: dict[str, Any]) -> cfg.TrainConfig:

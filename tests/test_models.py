@@ -198,3 +198,34 @@ def test_optflownet_learns_to_tell_opposite_shifts_apart_only_from_he_init(cost,
         assert towards > 1 and away < -1, (towards, away)
     else:
         assert abs(towards - away) < 0.05, (towards, away)
+
+
+def test_depthnet_he_initialisation_spares_the_disparity_heads():
+    # He's normal on every convolution of the encoder and decoder (a transposed convolution's fan in
+    # is its input channels x k^2); the heads keep torch's default (std 1 / sqrt(3 fan_in), non-zero
+    # biases), whose sigmoids start near 0.5 instead of saturated.
+    torch.manual_seed(0)
+    net = DepthNet(width=0.25, init="he")
+    conv = net.encoder[3][0][0]
+    assert abs(float(conv.weight.std()) / (2 / conv.weight[0].numel()) ** 0.5 - 1) < 0.05
+    assert float(conv.bias.abs().max()) == 0.0
+    deconv = net.upconvs[2][0]
+    fan_in = deconv.weight.shape[0] * deconv.weight[0, 0].numel()
+    assert abs(float(deconv.weight.std()) / (2 / fan_in) ** 0.5 - 1) < 0.05
+    for head in net.predict:
+        assert abs(float(head.weight.std()) / (3 * head.weight[0].numel()) ** -0.5 - 1) < 0.25
+        assert float(head.bias.abs().max()) > 0
+    image = torch.rand(2, 3, 64, 192)
+    with torch.no_grad():   # the fifth encoder level (4 x 12 px here): 0.12 against 0.01
+        he_level5 = float(_encode(net, image, 5).std())
+        torch.manual_seed(0)
+        default_level5 = float(_encode(DepthNet(width=0.25, init="pytorch"), image, 5).std())
+    assert he_level5 > 5 * default_level5, (he_level5, default_level5)
+    with pytest.raises(ValueError, match="DepthNet: init must be one of"):
+        DepthNet(init="xavier")
+
+
+def _encode(net, image, levels):
+    for block in net.encoder[:levels]:
+        image = block(image)
+    return image

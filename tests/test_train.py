@@ -165,11 +165,12 @@ def test_incompatible_checkpoint_is_refused_naming_what_differs(tmp_path):
 
 def test_a_run_saved_before_the_cost_volume_choice_reads_as_pwc_nets():
     saved = cfg.to_dict(cfg.preset("default"))
-    del saved["model"]["flow_cost"], saved["model"]["flow_init"], saved["model"]["motion_init"]
+    for key in ("flow_cost", "flow_init", "motion_init", "depth_init"):
+        del saved["model"][key]
     legacy = saved_config(saved).model
-    assert (legacy.flow_cost, legacy.flow_init, legacy.motion_init) == ("dot", "pytorch", "pytorch")
+    assert (legacy.flow_cost, legacy.flow_init, legacy.motion_init, legacy.depth_init) == ("dot", "pytorch", "pytorch", "pytorch")
     today = saved_config(cfg.to_dict(cfg.preset("default"))).model
-    assert (today.flow_cost, today.flow_init, today.motion_init) == ("cosine", "he", "he")
+    assert (today.flow_cost, today.flow_init, today.motion_init, today.depth_init) == ("cosine", "he", "he", "pytorch")
 
 
 def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
