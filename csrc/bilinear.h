@@ -63,55 +63,105 @@ inline Simd<T> gather_select(const T* plane, const int32_t* index, const int32_t
   return __builtin_convertvector(in, typename Lanes<T>::Mask) ? r : Simd<T>{};
 }
 
-// lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1] for one SIMD block: the two
-// horizontally adjacent corners of a bilinear tap in one 8- or 16-byte load per lane
-// instead of two scalar loads (and half the index loads).
-inline void load_pairs(const float* plane, const int32_t* base, Simd<float>& lo, Simd<float>& hi) {
-#if defined(__AVX512F__) || !defined(__SSE2__)
-  for (int v = 0; v < kSimdWidth<float>; ++v) lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1];
-#else
-  constexpr int kQuads = kSimdWidth<float> / 2;   // 64-bit pairs per 128-bit half
-  __m128 q[kQuads];
-  for (int h = 0; h < kQuads; ++h) {
+// AVX-512's gather and scatter instructions beat pairs of loads and scalar read-modify-writes on
+// Intel Xeon; on AMD EPYC (Zen 4) they lose (the warp of a 3-channel 256 x 832 image 1.4x slower
+// forward+backward, the splat 1.2x), so AMD's AVX-512 builds take the AVX2 loops for the taps.
+// GCC 12 names Zen 4 znver3 under -march=native.
+#if defined(__AVX512F__) && !defined(__znver3__) && !defined(__znver4__) && !defined(__znver5__)
+#define EPC_AVX512_GATHER_SCATTER 1
+#endif
+
+#if defined(__AVX2__)
+// 8 lanes of load_pairs: one 64-bit load per lane, two shuffles.
+inline void load_pairs8(const float* plane, const int32_t* base, __m256& lo, __m256& hi) {
+  __m128 q[4];
+  for (int h = 0; h < 4; ++h) {
     double first, second;   // memcpy: the pairs are only 4-byte aligned
     std::memcpy(&first, plane + base[2 * h], sizeof(first));
     std::memcpy(&second, plane + base[2 * h + 1], sizeof(second));
     q[h] = _mm_castpd_ps(_mm_set_pd(second, first));
   }
-#if defined(__AVX2__)
   // q[h] = (lo, hi) of lanes 2h, 2h + 1; 128-bit halves (q0, q2) and (q1, q3) give, per half,
   // lanes 0-3 and 4-7 in order after one shuffle.
   const __m256 a = _mm256_insertf128_ps(_mm256_castps128_ps256(q[0]), q[2], 1);
   const __m256 b = _mm256_insertf128_ps(_mm256_castps128_ps256(q[1]), q[3], 1);
-  lo = (Simd<float>)_mm256_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0));
-  hi = (Simd<float>)_mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1));
-#else
-  lo = (Simd<float>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(2, 0, 2, 0));
-  hi = (Simd<float>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(3, 1, 3, 1));
-#endif
-#endif
+  lo = _mm256_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0));
+  hi = _mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1));
 }
 
-inline void load_pairs(const double* plane, const int32_t* base, Simd<double>& lo, Simd<double>& hi) {
-#if defined(__AVX512F__) || !defined(__SSE2__)
-  for (int v = 0; v < kSimdWidth<double>; ++v) lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1];
-#elif defined(__AVX2__)
+// 4 lanes of load_pairs for doubles: one 128-bit load per lane.
+inline void load_pairs4(const double* plane, const int32_t* base, __m256d& lo, __m256d& hi) {
   const __m256d a = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(plane + base[0])),
                                          _mm_loadu_pd(plane + base[2]), 1);
   const __m256d b = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(plane + base[1])),
                                          _mm_loadu_pd(plane + base[3]), 1);
-  lo = (Simd<double>)_mm256_unpacklo_pd(a, b);
-  hi = (Simd<double>)_mm256_unpackhi_pd(a, b);
+  lo = _mm256_unpacklo_pd(a, b);
+  hi = _mm256_unpackhi_pd(a, b);
+}
+#endif
+
+#if defined(__AVX512F__)
+inline __m512 join(const __m256& low, const __m256& high) {
+  return _mm512_castpd_ps(_mm512_insertf64x4(_mm512_castpd256_pd512(_mm256_castps_pd(low)),
+                                             _mm256_castps_pd(high), 1));
+}
+inline __m512d join(const __m256d& low, const __m256d& high) {
+  return _mm512_insertf64x4(_mm512_castpd256_pd512(low), high, 1);
+}
+#endif
+
+// lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1] for one SIMD block: the two
+// horizontally adjacent corners of a bilinear tap in one 8- or 16-byte load per lane
+// instead of two scalar loads (and half the index loads).
+inline void load_pairs(const float* plane, const int32_t* base, Simd<float>& lo, Simd<float>& hi) {
+#if defined(__AVX512F__) && defined(__AVX2__)
+  __m256 l[2], h[2];
+  load_pairs8(plane, base, l[0], h[0]);
+  load_pairs8(plane, base + 8, l[1], h[1]);
+  lo = (Simd<float>)join(l[0], l[1]);
+  hi = (Simd<float>)join(h[0], h[1]);
+#elif defined(__AVX2__)
+  __m256 l, h;
+  load_pairs8(plane, base, l, h);
+  lo = (Simd<float>)l, hi = (Simd<float>)h;
+#elif defined(__SSE2__) && !defined(__AVX512F__)
+  __m128 q[2];
+  for (int k = 0; k < 2; ++k) {
+    double first, second;
+    std::memcpy(&first, plane + base[2 * k], sizeof(first));
+    std::memcpy(&second, plane + base[2 * k + 1], sizeof(second));
+    q[k] = _mm_castpd_ps(_mm_set_pd(second, first));
+  }
+  lo = (Simd<float>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(2, 0, 2, 0));
+  hi = (Simd<float>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(3, 1, 3, 1));
 #else
+  for (int v = 0; v < kSimdWidth<float>; ++v) lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1];
+#endif
+}
+
+inline void load_pairs(const double* plane, const int32_t* base, Simd<double>& lo, Simd<double>& hi) {
+#if defined(__AVX512F__) && defined(__AVX2__)
+  __m256d l[2], h[2];
+  load_pairs4(plane, base, l[0], h[0]);
+  load_pairs4(plane, base + 4, l[1], h[1]);
+  lo = (Simd<double>)join(l[0], l[1]);
+  hi = (Simd<double>)join(h[0], h[1]);
+#elif defined(__AVX2__)
+  __m256d l, h;
+  load_pairs4(plane, base, l, h);
+  lo = (Simd<double>)l, hi = (Simd<double>)h;
+#elif defined(__SSE2__) && !defined(__AVX512F__)
   const __m128d a = _mm_loadu_pd(plane + base[0]), b = _mm_loadu_pd(plane + base[1]);
   lo = (Simd<double>)_mm_unpacklo_pd(a, b);
   hi = (Simd<double>)_mm_unpackhi_pd(a, b);
+#else
+  for (int v = 0; v < kSimdWidth<double>; ++v) lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1];
 #endif
 }
 
 // Values of plane[index[v]] where inside[v] != 0, else 0, for one SIMD block.
 inline Simd<float> masked_gather(const float* plane, const int32_t* index, const int32_t* inside) {
-#if defined(__AVX512F__)
+#if defined(EPC_AVX512_GATHER_SCATTER)
   const __m512i m = _mm512_loadu_si512(inside);
   return (Simd<float>)_mm512_mask_i32gather_ps(_mm512_setzero_ps(), _mm512_test_epi32_mask(m, m),
                                                _mm512_loadu_si512(index), plane, 4);
@@ -121,7 +171,7 @@ inline Simd<float> masked_gather(const float* plane, const int32_t* index, const
 }
 
 inline Simd<double> masked_gather(const double* plane, const int32_t* index, const int32_t* inside) {
-#if defined(__AVX512F__)
+#if defined(EPC_AVX512_GATHER_SCATTER)
   const __m512i m = _mm512_cvtepi32_epi64(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(inside)));
   return (Simd<double>)_mm512_mask_i32gather_pd(
       _mm512_setzero_pd(), _mm512_test_epi64_mask(m, m),
@@ -141,7 +191,7 @@ inline bool all_finite(const T* p, int64_t n) {
   return true;
 }
 
-#if defined(__AVX512F__)
+#if defined(EPC_AVX512_GATHER_SCATTER)
 // plane[index[j]] += weight[j] * value[j] for j < n, in order. With AVX-512 a
 // block of pixels whose indices strictly increase (so no two lanes hit one
 // pixel: the usual case for smooth flows) is one gather, FMA and scatter;
@@ -232,7 +282,7 @@ struct RowTaps {
 
   // corners() reads pairs of adjacent corners (AVX2 and older, W >= 2) or gathers by index.
   static constexpr bool kPairs =
-#if defined(__AVX512F__)
+#if defined(EPC_AVX512_GATHER_SCATTER)
       false;
 #else
       true;
@@ -335,7 +385,7 @@ struct RowTaps {
 
   // The four corners' values of one block, 0 where a corner is outside the image.
   void corners(const T* plane, int64_t jb, Simd<T> (&v)[4]) const {
-#if !defined(__AVX512F__)   // AVX-512's masked gathers are faster than pairs of scalar loads
+#if !defined(EPC_AVX512_GATHER_SCATTER)   // else Intel's masked gathers: faster than pairs of loads
     if (use_pairs_) {
       using Mask = typename Lanes<T>::Mask;
       const Mask swap = __builtin_convertvector(lanes_at(shifted, jb), Mask);
@@ -508,7 +558,7 @@ void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C
         for (int64_t c = c_begin; c < c_end; ++c) {
           const T* val = values + (b * C + c) * HW + i * W;
           T* plane = out + (b * C + c) * HW;
-#if defined(__AVX512F__)
+#if defined(EPC_AVX512_GATHER_SCATTER)
           // A corner outside the image has weight 0 and a clamped in-image index:
           // adding 0 there keeps the loop free of branches. Only a non-finite
           // value would turn 0 * value into NaN; such rows take the select.

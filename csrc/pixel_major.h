@@ -6,13 +6,12 @@
 // few vector operations for all channels at once, and the row's taps are used once per pixel
 // instead of once per channel. The price is the copies into and out of that layout; they are
 // streamed (a tile of pixels at a time) and cost less than the random accesses they save from
-// two channels on (docs/operators.md, "How the kernels work").
+// kPixelMajorMinChannels on (docs/operators.md, "How the kernels work").
 //
 // Layout: one batch item is (H*W, Cp), Cp = C rounded up to whole 16-byte vectors, the
-// padding channels 0. The sums are those of bilinear.h in the same order (a scatter adds in
-// pixel order, the corners 0..3 of a pixel before the next pixel), so the results stay
-// independent of the thread count; only the flow gradient's sum over channels is formed in
-// vector lanes first.
+// padding channels 0. A scatter adds in pixel order, the corners 0..3 of a pixel before the
+// next pixel, whatever the number of threads; the flow gradient's sum over channels is formed
+// in vector lanes first, then across them.
 #pragma once
 
 #include "bilinear.h"
