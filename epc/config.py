@@ -105,7 +105,9 @@ class TrainConfig:
     # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with measured departures:
     # lambda_ds 0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 1 over all pixels
     # (docs/method.md, section 6; numbers in docs/results.md).
-    stages: List[StageConfig] = field(default_factory=lambda: synthetic_schedule(2200, 1000, 70, 200))
+    # 500 steps in each round's flow stage: at 200 the rounds' L_fc lesson took hold in one run and not
+    # in another differing only in rounding (docs/results.md, "The default run").
+    stages: List[StageConfig] = field(default_factory=lambda: synthetic_schedule(2200, 1000, 70, 500))
     # L_vs(D) where no flow exists (stage 1): "min" = per-pixel minimum over the sources (monodepth2),
     # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see
     # epc.losses.rigid_view_synthesis_without_flow.

@@ -122,16 +122,17 @@ def test_a_resumed_run_keeps_its_curve(monkeypatch, tmp_path):
             assert b["metrics"][task] == pytest.approx(a["metrics"][task], rel=1e-5, abs=1e-7)
 
 
-def test_curve_every_is_validated_and_the_default_run_gets_seven_flow_points():
+def test_curve_every_is_validated_and_the_default_run_gets_eleven_flow_points():
     with pytest.raises(ValueError, match=re.escape("curve_every must be >= 1, got 0")):
         cfg.validate(cfg.apply_override(cfg.preset("default"), "curve_every=0"))
     assert cfg.validate(cfg.apply_override(cfg.preset("default"), "curve_every=null")).curve_every is None
-    # curve_every 200: 2_flow (1,000 steps) at 200, 400, 600, 800; the 3b rounds (200 steps) only at
-    # their ends; with the three flow stages' ends, 7 points in the flow stages.
+    # curve_every 200: 2_flow (1,000 steps) at 200, 400, 600, 800; the 3b rounds (500 steps) at 200
+    # and 400; with the three flow stages' ends, 11 points in the flow stages.
     c = cfg.preset("default")
     inside = [(s.name, k) for s in c.stages for k in range(1, s.steps + 1) if train_module.curve_due(s, k, c)]
-    assert inside == [("2_flow", 200), ("2_flow", 400), ("2_flow", 600), ("2_flow", 800)]
-    assert len(inside) + sum(s.train == "flow" for s in c.stages) == 7
+    assert inside == [("2_flow", 200), ("2_flow", 400), ("2_flow", 600), ("2_flow", 800),
+                      ("3b_flow_round1", 200), ("3b_flow_round1", 400), ("3b_flow_round2", 200), ("3b_flow_round2", 400)]
+    assert len(inside) + sum(s.train == "flow" for s in c.stages) == 11
     off = cfg.apply_override(cfg.preset("default"), "curve_every=null")
     assert not any(train_module.curve_due(s, k, off) for s in off.stages for k in range(1, s.steps + 1))
 

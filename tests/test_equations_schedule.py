@@ -68,7 +68,7 @@ def _default_stages(steps):
 
 def test_default_preset_as_configured():
     c = cfg.preset("default")
-    assert _table(c.stages) == _default_stages((2200, 1000, 70, 200))
+    assert _table(c.stages) == _default_stages((2200, 1000, 70, 500))
     assert c.reprojection == "min" and c.fc_region == "all"
     assert c.stereo_weights == [4.0, 10.0, 1.0] and c.data.batch_size == 4
 
