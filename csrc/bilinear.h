@@ -27,6 +27,7 @@
 #include "common.h"
 
 #include <algorithm>
+#include <type_traits>
 #include <vector>
 
 #if defined(__AVX512F__) || defined(__AVX2__) || defined(__SSE2__)
@@ -72,8 +73,8 @@ inline Simd<T> gather_select(const T* plane, const int32_t* index, const int32_t
 #endif
 
 #if defined(__AVX2__)
-// 8 lanes of load_pairs: one 64-bit load per lane, two shuffles.
-inline void load_pairs8(const float* plane, const int32_t* base, __m256& lo, __m256& hi) {
+// One 256-bit register of load_pairs (8 floats: one 64-bit load per lane, two shuffles).
+inline void load_pairs256(const float* plane, const int32_t* base, __m256& lo, __m256& hi) {
   __m128 q[4];
   for (int h = 0; h < 4; ++h) {
     double first, second;   // memcpy: the pairs are only 4-byte aligned
@@ -89,8 +90,8 @@ inline void load_pairs8(const float* plane, const int32_t* base, __m256& lo, __m
   hi = _mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1));
 }
 
-// 4 lanes of load_pairs for doubles: one 128-bit load per lane.
-inline void load_pairs4(const double* plane, const int32_t* base, __m256d& lo, __m256d& hi) {
+// One 256-bit register of load_pairs (4 doubles: one 128-bit load per lane).
+inline void load_pairs256(const double* plane, const int32_t* base, __m256d& lo, __m256d& hi) {
   const __m256d a = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(plane + base[0])),
                                          _mm_loadu_pd(plane + base[2]), 1);
   const __m256d b = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(plane + base[1])),
@@ -112,50 +113,38 @@ inline __m512d join(const __m256d& low, const __m256d& high) {
 
 // lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1] for one SIMD block: the two
 // horizontally adjacent corners of a bilinear tap in one 8- or 16-byte load per lane
-// instead of two scalar loads (and half the index loads).
-inline void load_pairs(const float* plane, const int32_t* base, Simd<float>& lo, Simd<float>& hi) {
-#if defined(__AVX512F__) && defined(__AVX2__)
-  __m256 l[2], h[2];
-  load_pairs8(plane, base, l[0], h[0]);
-  load_pairs8(plane, base + 8, l[1], h[1]);
-  lo = (Simd<float>)join(l[0], l[1]);
-  hi = (Simd<float>)join(h[0], h[1]);
-#elif defined(__AVX2__)
-  __m256 l, h;
-  load_pairs8(plane, base, l, h);
-  lo = (Simd<float>)l, hi = (Simd<float>)h;
-#elif defined(__SSE2__) && !defined(__AVX512F__)
-  __m128 q[2];
-  for (int k = 0; k < 2; ++k) {
-    double first, second;
-    std::memcpy(&first, plane + base[2 * k], sizeof(first));
-    std::memcpy(&second, plane + base[2 * k + 1], sizeof(second));
-    q[k] = _mm_castpd_ps(_mm_set_pd(second, first));
-  }
-  lo = (Simd<float>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(2, 0, 2, 0));
-  hi = (Simd<float>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(3, 1, 3, 1));
+// instead of two scalar loads (and half the index loads). With AVX-512, two 256-bit halves.
+template <typename T>
+inline void load_pairs(const T* plane, const int32_t* base, Simd<T>& lo, Simd<T>& hi) {
+#if defined(__AVX2__)
+  using Half = std::conditional_t<sizeof(T) == 4, __m256, __m256d>;
+  Half l[2], h[2];
+  load_pairs256(plane, base, l[0], h[0]);
+#if defined(__AVX512F__)
+  load_pairs256(plane, base + 32 / sizeof(T), l[1], h[1]);   // the second half's lanes
+  lo = (Simd<T>)join(l[0], l[1]);
+  hi = (Simd<T>)join(h[0], h[1]);
 #else
-  for (int v = 0; v < kSimdWidth<float>; ++v) lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1];
+  lo = (Simd<T>)l[0], hi = (Simd<T>)h[0];
 #endif
-}
-
-inline void load_pairs(const double* plane, const int32_t* base, Simd<double>& lo, Simd<double>& hi) {
-#if defined(__AVX512F__) && defined(__AVX2__)
-  __m256d l[2], h[2];
-  load_pairs4(plane, base, l[0], h[0]);
-  load_pairs4(plane, base + 4, l[1], h[1]);
-  lo = (Simd<double>)join(l[0], l[1]);
-  hi = (Simd<double>)join(h[0], h[1]);
-#elif defined(__AVX2__)
-  __m256d l, h;
-  load_pairs4(plane, base, l, h);
-  lo = (Simd<double>)l, hi = (Simd<double>)h;
-#elif defined(__SSE2__) && !defined(__AVX512F__)
-  const __m128d a = _mm_loadu_pd(plane + base[0]), b = _mm_loadu_pd(plane + base[1]);
-  lo = (Simd<double>)_mm_unpacklo_pd(a, b);
-  hi = (Simd<double>)_mm_unpackhi_pd(a, b);
+#elif defined(__SSE2__)
+  if constexpr (sizeof(T) == 4) {
+    __m128 q[2];
+    for (int k = 0; k < 2; ++k) {
+      double first, second;   // memcpy: the pairs are only 4-byte aligned
+      std::memcpy(&first, plane + base[2 * k], sizeof(first));
+      std::memcpy(&second, plane + base[2 * k + 1], sizeof(second));
+      q[k] = _mm_castpd_ps(_mm_set_pd(second, first));
+    }
+    lo = (Simd<T>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(2, 0, 2, 0));
+    hi = (Simd<T>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(3, 1, 3, 1));
+  } else {
+    const __m128d a = _mm_loadu_pd(plane + base[0]), b = _mm_loadu_pd(plane + base[1]);
+    lo = (Simd<T>)_mm_unpacklo_pd(a, b);
+    hi = (Simd<T>)_mm_unpackhi_pd(a, b);
+  }
 #else
-  for (int v = 0; v < kSimdWidth<double>; ++v) lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1];
+  for (int v = 0; v < kSimdWidth<T>; ++v) lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1];
 #endif
 }
 
