@@ -72,16 +72,21 @@ inline Simd<T> gather_select(const T* plane, const int32_t* index, const int32_t
 #define EPC_AVX512_GATHER_SCATTER 1
 #endif
 
+#if defined(__SSE2__)
+// The pairs (plane[base[l]], plane[base[l] + 1]) of lanes l = 0, 1 in one 128-bit register.
+inline __m128 two_pairs(const float* plane, const int32_t* base) {
+  double first, second;   // memcpy: the pairs are only 4-byte aligned
+  std::memcpy(&first, plane + base[0], sizeof(first));
+  std::memcpy(&second, plane + base[1], sizeof(second));
+  return _mm_castpd_ps(_mm_set_pd(second, first));
+}
+#endif
+
 #if defined(__AVX2__)
 // One 256-bit register of load_pairs (8 floats: one 64-bit load per lane, two shuffles).
 inline void load_pairs256(const float* plane, const int32_t* base, __m256& lo, __m256& hi) {
   __m128 q[4];
-  for (int h = 0; h < 4; ++h) {
-    double first, second;   // memcpy: the pairs are only 4-byte aligned
-    std::memcpy(&first, plane + base[2 * h], sizeof(first));
-    std::memcpy(&second, plane + base[2 * h + 1], sizeof(second));
-    q[h] = _mm_castpd_ps(_mm_set_pd(second, first));
-  }
+  for (int h = 0; h < 4; ++h) q[h] = two_pairs(plane, base + 2 * h);
   // q[h] = (lo, hi) of lanes 2h, 2h + 1; 128-bit halves (q0, q2) and (q1, q3) give, per half,
   // lanes 0-3 and 4-7 in order after one shuffle.
   const __m256 a = _mm256_insertf128_ps(_mm256_castps128_ps256(q[0]), q[2], 1);
@@ -129,13 +134,7 @@ inline void load_pairs(const T* plane, const int32_t* base, Simd<T>& lo, Simd<T>
 #endif
 #elif defined(__SSE2__)
   if constexpr (sizeof(T) == 4) {
-    __m128 q[2];
-    for (int k = 0; k < 2; ++k) {
-      double first, second;   // memcpy: the pairs are only 4-byte aligned
-      std::memcpy(&first, plane + base[2 * k], sizeof(first));
-      std::memcpy(&second, plane + base[2 * k + 1], sizeof(second));
-      q[k] = _mm_castpd_ps(_mm_set_pd(second, first));
-    }
+    const __m128 q[2] = {two_pairs(plane, base), two_pairs(plane, base + 2)};
     lo = (Simd<T>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(2, 0, 2, 0));
     hi = (Simd<T>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(3, 1, 3, 1));
   } else {
