@@ -92,8 +92,9 @@ class DepthNet(nn.Module):
 
     init "pytorch" (torch's default) or "he" (:func:`he_init` on every convolution but the
     disparity heads, which keep torch's: at He's scale their sigmoids start saturated, and the
-    default run's stage 1 ended at abs_rel 0.389). With "he" the default run's stage 1 ends at
-    abs_rel 0.251 (0.258 with torch's), the whole run at 0.262 and mIoU 0.217 (0.258, 0.239).
+    default run's stage 1 ended at abs_rel 0.389). With "he" the default run (200-step rounds)
+    ends stage 1 at abs_rel 0.251 (0.258 with torch's), the run at 0.262 and mIoU 0.217 (0.258,
+    0.239).
 
     forward(image (B, 3, H, W)) -> list of 4 disparities (B, outputs, H/2^s, W/2^s), finest first.
     """
