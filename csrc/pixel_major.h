@@ -143,7 +143,7 @@ inline void transpose(const T* src, int64_t ss, T* dst, int64_t ds, int64_t rows
 // slower, the planes' runs too short for the prefetchers).
 constexpr int64_t kTilePixels = 256;
 
-template <typename T, typename F>
+template <typename F>
 inline void for_pixel_tiles(int64_t B, int64_t HW, const F& f) {
   const int64_t tiles = (HW + kTilePixels - 1) / kTilePixels;
   at::parallel_for(0, B * tiles, 1, [&](int64_t begin, int64_t end) {
@@ -156,14 +156,14 @@ inline void for_pixel_tiles(int64_t B, int64_t HW, const F& f) {
 
 template <typename T>
 void to_pixel_major(const T* src, T* dst, int64_t B, int64_t C, int64_t HW, int64_t Cp) {
-  for_pixel_tiles<T>(B, HW, [&](int64_t b, int64_t p0, int64_t n) {
+  for_pixel_tiles(B, HW, [&](int64_t b, int64_t p0, int64_t n) {
     transpose(src + b * C * HW + p0, HW, dst + (b * HW + p0) * Cp, Cp, C, n, /*exact_rows=*/false);
   });
 }
 
 template <typename T>
 void to_plane_major(const T* src, T* dst, int64_t B, int64_t C, int64_t HW, int64_t Cp) {
-  for_pixel_tiles<T>(B, HW, [&](int64_t b, int64_t p0, int64_t n) {
+  for_pixel_tiles(B, HW, [&](int64_t b, int64_t p0, int64_t n) {
     transpose(src + (b * HW + p0) * Cp, Cp, dst + b * C * HW + p0, HW, n, C, /*exact_rows=*/true);
   });
 }
