@@ -417,6 +417,23 @@ def _rz(a):
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def test_step_errors_by_hand():
+    # True steps of 1, 2 and 0 m along z; estimates: 0.5 m along z, 2 m along x, 0.3 m along y.
+    true = np.tile(np.eye(4), (3, 1, 1))
+    true[:, 2, 3] = [1.0, 2.0, 0.0]
+    est = np.tile(np.eye(4), (3, 1, 1))
+    est[0, 2, 3], est[1, 0, 3], est[2, 1, 3] = 0.5, 2.0, 0.3
+    r = ev.step_errors(true, est)
+    # Errors 0.5, sqrt(8), 0.3: median 0.5. Ratios over the moving steps only: 0.5 and 1 (10th / 90th
+    # percentiles by linear interpolation: 0.55 and 0.95); a scale error alone would leave the ATE at 0.
+    assert r["step_error_median"] == pytest.approx(0.5, rel=1e-12)
+    assert r["step_ratio_p10"] == pytest.approx(0.55, rel=1e-12)
+    assert r["step_ratio_p90"] == pytest.approx(0.95, rel=1e-12)
+    assert ev.step_errors(true, true)["step_error_median"] == 0.0
+    with pytest.raises(ValueError, match="est_steps"):
+        ev.step_errors(true, est[:2])
+
+
 def test_ate_5frame_sequence_mean_std_by_hand():
     gt = _straight(6, 1.0)
     est = gt.copy()
@@ -702,6 +719,8 @@ def test_synthetic_baselines_by_hand():
     o = b["odometry"]
     assert o["ate_mean"] == pytest.approx((a + 2 * a + 2 * a) / 3, rel=1e-9)   # 1 + 2 snippets
     assert o["ate_std"] == pytest.approx(a * math.sqrt(2) / 3, rel=1e-9)
+    # Every step of both sequences (4 of 1 m, 5 of 2 m) missed by its whole length; no step's length kept.
+    assert o["step_error_median"] == pytest.approx(2.0) and (o["step_ratio_p10"], o["step_ratio_p90"]) == (0.0, 0.0)
     # All static (nothing predicted moving) against the 0 / 1 moving_gt, on the pixels the depth is scored on
     # (gt 10, 4 | 20: moving, moving | static): [[1, 0], [2, 0]]. On all 8 pixels it would be [[5, 0], [3, 0]].
     s = b["segmentation"]
@@ -785,6 +804,10 @@ def test_synthetic_evaluate_networks_protocol():
     assert r["flow"] == pytest.approx({"epe_all": 1 / 12, "epe_noc": 0.0, "epe_occ": 1.0}, abs=1e-6)
     # Odometry: chained T_{i -> i+1}^-1 rebuild the (rotating) trajectory up to scale: ATE 0.
     assert r["odometry"]["ate_mean"] == pytest.approx(0, abs=1e-6)
+    # Steps: the halved translations times the depth's scale 2 are the true steps (unscaled: ratios 0.5).
+    o = r["odometry"]
+    assert o["step_error_median"] == pytest.approx(0, abs=1e-5)
+    assert (o["step_ratio_p10"], o["step_ratio_p90"]) == (pytest.approx(1, rel=1e-5), pytest.approx(1, rel=1e-5))
     assert set(r["segmentation"]) == {"pixel_acc", "mean_acc", "miou", "fwiou", "iou_static", "iou_moving"}
 
 

@@ -16,7 +16,7 @@ from .flow import (KITTI2012_OUTLIER_REL, KITTI_OUTLIER_ABS, KITTI_OUTLIER_REL, 
                    kitti_flow_accumulator, kitti_flow_masks, sintel_flow_masks, upsample_flow)
 from .odometry import (ALIGNMENTS, ATE_SNIPPET_LEN, ODOM_SEGMENT_LENGTHS, ODOM_STEP_FRAMES, align_trajectory,
                        ate_5frame, ate_5frame_sequence, kitti_odometry_errors, odometry_toolbox_eval,
-                       relative_pose_errors, trajectory_ate, trajectory_distances, umeyama_alignment)
+                       relative_pose_errors, step_errors, trajectory_ate, trajectory_distances, umeyama_alignment)
 from .sceneflow import (SceneFlowAccumulator, disparity_errors, mono_sceneflow_disparities, sceneflow_outliers)
 from .segmentation import (KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD, ConfusionMatrix,
                            segmentation_scores)

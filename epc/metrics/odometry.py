@@ -76,6 +76,30 @@ def ate_5frame_sequence(gt_poses: ArrayLike, est_poses: ArrayLike, snippet_len: 
     return {"ate_mean": float(a.mean()), "ate_std": float(a.std()), "n_snippets": float(S)}
 
 
+def step_errors(true_steps: ArrayLike, est_steps: ArrayLike) -> dict[str, float]:
+    """How well single frame-to-frame steps are known in metres, which the snippet ATE (it fits a
+    scale per snippet) does not show: the error of a step's translation is what the moving-object
+    mask sees on every static pixel.
+
+    true_steps, est_steps: (N, 4, 4) relative poses (T_{t->t+1}, or any fixed convention for both),
+    the estimates' translations already in metres (the synthetic protocol scales them by the
+    image's median depth ratio, as the depth). Returns step_error_median, the median over steps of
+    ||t_est - t_true|| (m), and step_ratio_p10 / step_ratio_p90, the 10th and 90th percentiles of
+    ||t_est|| / ||t_true|| over the steps that move (||t_true|| > 0).
+    """
+    g, e = _poses(true_steps, "true_steps"), _poses(est_steps, "est_steps")
+    _same_shape(g, e, ("true_steps", "est_steps"))
+    if g.shape[0] == 0:
+        return {"step_error_median": float("nan"), "step_ratio_p10": float("nan"), "step_ratio_p90": float("nan")}
+    t_true, t_est = g[:, :3, 3], e[:, :3, 3]
+    length = np.linalg.norm(t_true, axis=1)
+    moves = length > 0
+    ratio = np.linalg.norm(t_est[moves], axis=1) / length[moves]
+    p10, p90 = np.percentile(ratio, [10, 90]) if ratio.size else (float("nan"), float("nan"))
+    return {"step_error_median": float(np.median(np.linalg.norm(t_est - t_true, axis=1))),
+            "step_ratio_p10": float(p10), "step_ratio_p90": float(p90)}
+
+
 def trajectory_distances(poses: ArrayLike) -> np.ndarray:
     """(N,) cumulative path length (m) along the positions of (N, 4, 4) poses (devkit)."""
     t = _poses(poses, "poses")[:, :3, 3]

@@ -86,6 +86,7 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
     flows = _FlowSplits()
     confusion = metrics.ConfusionMatrix(2)
     step_poses = {}   # (sequence, frame) -> T_{frame -> frame+1}
+    metric_steps = {}  # the same with the translation in metres (the target image's depth scale)
     n = len(dataset)
     batches = range(0, n, batch_size)
     if max_batches is not None:
@@ -108,13 +109,14 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
             step_poses.setdefault((k, i - 1), invert_transform(poses[b:b + 1, 0])[0].numpy())  # T_{i-1 -> i}
             # Moving objects: the HMP's unexplained motion, depths and translation scaled to metres.
             scale = _median_scale(depth_t[b, 0].numpy(), gt)
+            metric_steps[(k, i)] = _metric_pose(poses[b:b + 1, 1], scale)[0].numpy()
+            metric_steps.setdefault((k, i - 1), invert_transform(_metric_pose(poses[b:b + 1, 0], scale))[0].numpy())
             seg = {"depth": (depth_t[b:b + 1] * scale, depth_next[b:b + 1] * scale),
                    "pose": _metric_pose(poses[b:b + 1, 1], scale), "flow": (flow_ts[b:b + 1], flow_st[b:b + 1])}
             if truth:
                 seq = dataset.sequences[k]
-                P = seq["poses"].double()
                 true = {"depth": (item["depth_gt"][None], seq["depth"][i + 1][None]),
-                        "pose": (torch.linalg.inv(P[i + 1]) @ P[i]).float()[None],
+                        "pose": torch.from_numpy(_true_step(dataset, k, i)).float()[None],
                         "flow": (item["flow_gt"][None], seq["flow_backward"][i][None])}
                 seg.update({t: true[t] for t in truth})
             moving = moving_mask(*seg["depth"], *seg["flow"], item["K"], seg["pose"], moving_threshold)
@@ -122,7 +124,7 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
     return {
         "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
         "flow": flows.result(),
-        "odometry": _odometry(dataset, step_poses),
+        "odometry": {**_odometry(dataset, step_poses), **_step_errors(dataset, metric_steps)},
         "segmentation": _segmentation(confusion),
     }
 
@@ -155,6 +157,19 @@ def _odometry(dataset, step_poses):
             chain.append(chain[-1] @ np.linalg.inv(step_poses[(k, i)]))
         trajectories.append(np.stack(chain))
     return _pooled_ate(dataset, trajectories)
+
+
+def _true_step(dataset, k, i):
+    P = dataset.sequences[k]["poses"].double()
+    return (torch.linalg.inv(P[i + 1]) @ P[i]).numpy()   # T_{i -> i+1} of camera-to-world poses
+
+
+def _step_errors(dataset, metric_steps):
+    """metrics.step_errors over the steps T_{i -> i+1} of every sequence that the evaluation saw."""
+    keys = [(k, i) for k, i in sorted(metric_steps) if 0 <= i < dataset.sequences[k]["poses"].shape[0] - 1]
+    true = np.stack([_true_step(dataset, k, i) for k, i in keys]) if keys else np.zeros((0, 4, 4))
+    est = np.stack([metric_steps[key] for key in keys]) if keys else np.zeros((0, 4, 4))
+    return metrics.step_errors(true, est)
 
 
 def _pooled_ate(dataset, trajectories):
@@ -210,7 +225,9 @@ def baselines(train_dataset: SyntheticSnippets, test_dataset: SyntheticSnippets)
     return {
         "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
         "flow": flows.result(),
-        "odometry": _pooled_ate(test_dataset, identity),
+        "odometry": {**_pooled_ate(test_dataset, identity),
+                     **_step_errors(test_dataset, {(k, i): np.eye(4) for k, seq in enumerate(test_dataset.sequences)
+                                                   for i in range(seq["poses"].shape[0] - 1)})},
         "segmentation": _segmentation(confusion),
     }
 
@@ -220,18 +237,19 @@ def print_results(result: dict[str, Any]) -> None:
     evaluation (the eval.json layout of epc.train)."""
     rows = [("depth", "abs_rel"), ("depth", "sq_rel"), ("depth", "rmse"), ("depth", "rmse_log"), ("depth", "a1"),
             ("depth", "a2"), ("depth", "a3"), ("flow", "epe_all"), ("flow", "epe_noc"), ("flow", "epe_occ"),
-            ("odometry", "ate_mean"), ("odometry", "ate_std"), ("segmentation", "pixel_acc"),
+            ("odometry", "ate_mean"), ("odometry", "ate_std"), ("odometry", "step_error_median"),
+            ("odometry", "step_ratio_p10"), ("odometry", "step_ratio_p90"), ("segmentation", "pixel_acc"),
             ("segmentation", "mean_acc"), ("segmentation", "miou"), ("segmentation", "fwiou"),
             ("segmentation", "iou_static"), ("segmentation", "iou_moving")]
     stages = list(result["stages"])
     shown = [s for s in stages if s.startswith("2_") or s.startswith("3b_")]
-    header = f"{'task':<13}{'metric':<10}{'EPC++':>9}{'baseline':>10}" + "".join(f"{s[:14]:>16}" for s in shown)
+    header = f"{'task':<13}{'metric':<18}{'EPC++':>9}{'baseline':>10}" + "".join(f"{s[:14]:>16}" for s in shown)
     print("\nHeld-out synthetic evaluation (baselines: train-median depth, zero flow, identity pose, all static)")
     print(header)
     print("-" * len(header))
     for task, metric in rows:
         cells = "".join(f"{_cell(result['stages'][s], task, metric):>16.4f}" for s in shown)
-        print(f"{task:<13}{metric:<10}{_cell(result, task, metric):>9.4f}"
+        print(f"{task:<13}{metric:<18}{_cell(result, task, metric):>9.4f}"
               f"{_cell(result['baselines'], task, metric):>10.4f}{cells}")
 
 
