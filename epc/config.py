@@ -127,7 +127,7 @@ class TrainConfig:
     eval_batches: Optional[int] = None  # limit held-out evaluation batches (None: all)
     # Held-out evaluation every curve_every steps inside the flow stages too (besides every stage end), for
     # the learning curves (eval.json "curve", curves.png, TensorBoard heldout/*); None: stage ends only.
-    # 200: 4 points inside the default run's 2_flow, none inside its 200-step rounds (the cost: README).
+    # 200: 4 points inside the default run's 2_flow and 2 inside each 500-step round (the cost: README).
     curve_every: Optional[int] = 200
     stereo_weights: List[float] = field(default_factory=lambda: [4.0, 10.0, 1.0])  # cvs, cs, left-right
 

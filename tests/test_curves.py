@@ -131,7 +131,8 @@ def test_curve_every_is_validated_and_the_default_run_gets_eleven_flow_points():
     c = cfg.preset("default")
     inside = [(s.name, k) for s in c.stages for k in range(1, s.steps + 1) if train_module.curve_due(s, k, c)]
     assert inside == [("2_flow", 200), ("2_flow", 400), ("2_flow", 600), ("2_flow", 800),
-                      ("3b_flow_round1", 200), ("3b_flow_round1", 400), ("3b_flow_round2", 200), ("3b_flow_round2", 400)]
+                      ("3b_flow_round1", 200), ("3b_flow_round1", 400),
+                      ("3b_flow_round2", 200), ("3b_flow_round2", 400)]
     assert len(inside) + sum(s.train == "flow" for s in c.stages) == 11
     off = cfg.apply_override(cfg.preset("default"), "curve_every=null")
     assert not any(train_module.curve_due(s, k, off) for s in off.stages for k in range(1, s.steps + 1))

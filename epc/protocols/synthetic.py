@@ -109,10 +109,11 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
             step_poses.setdefault((k, i - 1), invert_transform(poses[b:b + 1, 0])[0].numpy())  # T_{i-1 -> i}
             # Moving objects: the HMP's unexplained motion, depths and translation scaled to metres.
             scale = _median_scale(depth_t[b, 0].numpy(), gt)
-            metric_steps[(k, i)] = _metric_pose(poses[b:b + 1, 1], scale)[0].numpy()
+            step = _metric_pose(poses[b:b + 1, 1], scale)                   # T_{i -> i+1}, metres
+            metric_steps[(k, i)] = step[0].numpy()
             metric_steps.setdefault((k, i - 1), invert_transform(_metric_pose(poses[b:b + 1, 0], scale))[0].numpy())
             seg = {"depth": (depth_t[b:b + 1] * scale, depth_next[b:b + 1] * scale),
-                   "pose": _metric_pose(poses[b:b + 1, 1], scale), "flow": (flow_ts[b:b + 1], flow_st[b:b + 1])}
+                   "pose": step, "flow": (flow_ts[b:b + 1], flow_st[b:b + 1])}
             if truth:
                 seq = dataset.sequences[k]
                 true = {"depth": (item["depth_gt"][None], seq["depth"][i + 1][None]),
