@@ -157,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--truth", type=_segmentation_inputs, default=(), metavar="INPUTS",
                    help="segmentation only: take these HMP inputs from the ground truth instead of the networks, "
                         f"comma-separated of {','.join(SEGMENTATION_INPUTS)} (which input limits the moving mask)")
+    s.add_argument("--error-scale", type=float, default=1.0, metavar="S",
+                   help="segmentation only: the other HMP inputs moved toward the ground truth, their errors S "
+                        "times the networks' (0 = the truth, default 1): how good the networks must be for the mask")
     return p
 
 

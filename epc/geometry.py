@@ -45,6 +45,32 @@ def invert_transform(T: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def interpolate_transform(T0: torch.Tensor, T1: torch.Tensor, s: float) -> torch.Tensor:
+    """(B, 4, 4) rigid transforms the fraction s of the way from T0 to T1: the rotation turned by s times
+    the angle of R1 R0^T about its axis, the translation (1 - s) t0 + s t1; s = 0 gives T0, 1 gives T1, and
+    s outside [0, 1] extrapolates. The axis comes from the quaternion's signs, so an exactly 180-degree
+    R1 R0^T may take the other of its two axes."""
+    m = T1[:, :3, :3] @ T0[:, :3, :3].transpose(1, 2)   # R1 R0^T
+    # Quaternion (w, v) of rel, each |component| from the diagonal, v's signs from the skew part.
+    trace_terms = torch.stack([1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+                               1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
+    q = trace_terms.clamp_min(0).sqrt() / 2
+    skew = torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1)
+    v = torch.copysign(q[:, 1:], skew)
+    half_angle = torch.atan2(v.norm(dim=-1), q[:, 0])
+    axis = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    angle = 2 * half_angle * s
+    zero = torch.zeros_like(angle)
+    cross = torch.stack([zero, -axis[:, 2], axis[:, 1], axis[:, 2], zero, -axis[:, 0],
+                         -axis[:, 1], axis[:, 0], zero], -1).view(-1, 3, 3)
+    eye = torch.eye(3, dtype=T0.dtype, device=T0.device)
+    turn = eye + angle.sin()[:, None, None] * cross + (1 - angle.cos())[:, None, None] * (cross @ cross)
+    out = T0.clone()
+    out[:, :3, :3] = turn @ T0[:, :3, :3]
+    out[:, :3, 3] = (1 - s) * T0[:, :3, 3] + s * T1[:, :3, 3]
+    return out
+
+
 def stereo_transform(baseline: float | torch.Tensor, batch: int, dtype: torch.dtype = torch.float32,
                      device: torch.device | str | None = None) -> torch.Tensor:
     """(batch, 4, 4) T_{target->partner}: a pure x-translation by -baseline (the partner sits at

@@ -3,8 +3,8 @@ import math
 import torch
 
 import epc_ops
-from epc.geometry import (backproject, euler_to_rotation, invert_transform, pose_vec_to_mat, scale_intrinsics,
-                          transform_points)
+from epc.geometry import (backproject, euler_to_rotation, interpolate_transform, invert_transform, pose_vec_to_mat,
+                          scale_intrinsics, transform_points)
 from op_specs import camera
 
 
@@ -57,3 +57,24 @@ def test_scale_intrinsics():
     half = scale_intrinsics(K, 0.5, 0.25)
     assert half[0, 0, 0] == K[0, 0, 0] / 2 and half[0, 0, 2] == K[0, 0, 2] / 2
     assert half[0, 1, 1] == K[0, 1, 1] / 4 and half[0, 1, 2] == K[0, 1, 2] / 4 and half[0, 2, 2] == 1
+
+
+def _rigid(R, t):
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3], T[:3, 3] = R, torch.tensor(t, dtype=torch.float64)
+    return T[None]
+
+
+def test_interpolate_transform_turns_about_the_relative_axis():
+    # From R0 to R1 = rot_z(1.2) R0 (any R0): s = 0.25 turns by 0.3 about z, the translation a quarter.
+    R0 = rot_x(0.4) @ rot_y(-0.7)
+    T0, T1 = _rigid(R0, [1.0, 2.0, 3.0]), _rigid(rot_z(1.2) @ R0, [5.0, 2.0, -1.0])
+    torch.testing.assert_close(interpolate_transform(T0, T1, 0.25), _rigid(rot_z(0.3) @ R0, [2.0, 2.0, 2.0]))
+    torch.testing.assert_close(interpolate_transform(T0, T1, 0.0), T0)
+    torch.testing.assert_close(interpolate_transform(T0, T1, 1.0), T1)
+    torch.testing.assert_close(interpolate_transform(T0, T1, 2.0)[0, :3, :3], rot_z(2.4) @ R0)
+    # 179 degrees about a tilted axis (a sign or half-angle slip shows here), and no rotation at all.
+    axis_R = rot_y(0.5) @ rot_x(math.radians(179)) @ rot_y(-0.5)
+    half = interpolate_transform(T0, _rigid(axis_R @ R0, [1.0, 2.0, 3.0]), 0.5)[0, :3, :3]
+    torch.testing.assert_close(half, rot_y(0.5) @ rot_x(math.radians(89.5)) @ rot_y(-0.5) @ R0)
+    torch.testing.assert_close(interpolate_transform(T0, T0, 0.3), T0)

@@ -22,6 +22,7 @@ from epc import eval as cli
 from epc import metrics as ev
 from epc.protocols import checkpoint as ckpt
 from epc.protocols import synthetic as synthetic_eval
+from epc.geometry import pose_vec_to_mat
 from epc.data import io
 
 DATA = os.path.join(SHARED, "data")
@@ -838,8 +839,31 @@ def test_synthetic_segmentation_rewards_the_true_depth_flow_and_pose():
                                                 pytest.approx(truth["iou_1"], abs=1e-12))
     learned = synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("depth", "flow"))["segmentation"]
     assert learned["miou"] < truth["miou"] - 0.1             # identity pose: every static pixel moves by the step
+    # error_scale 0 moves every learned input onto its ground truth: the same scores again.
+    seg = synthetic_eval.evaluate_networks(_ConstantNets(), data, error_scale=0.0)["segmentation"]
+    assert (seg["miou"], seg["iou_moving"]) == (pytest.approx(truth["miou"], abs=1e-12),
+                                                pytest.approx(truth["iou_1"], abs=1e-12))
+    with pytest.raises(ValueError, match=r"error_scale: expected a finite number >= 0, got -0.5"):
+        synthetic_eval.evaluate_networks(_ConstantNets(), data, error_scale=-0.5)
     with pytest.raises(ValueError, match="truth: expected some of depth, pose, flow, got speed"):
         synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("speed",))
+
+
+def test_toward_truth_scales_each_inputs_error():
+    true_d, learned_d = torch.full((1, 1, 2, 2), 2.0), torch.full((1, 1, 2, 2), 8.0)
+    # Depth geometrically (relative errors scale): halfway from 2 to 8 is 4 (linearly it would be 5).
+    (half, _) = synthetic_eval.toward_truth("depth", (learned_d, learned_d), (true_d, true_d), 0.5)
+    assert torch.allclose(half, torch.full_like(half, 4.0))
+    true_f, learned_f = torch.zeros(1, 2, 2, 2), torch.tensor([4.0, -2.0]).view(1, 2, 1, 1).expand(1, 2, 2, 2)
+    (quarter, _) = synthetic_eval.toward_truth("flow", (learned_f, learned_f), (true_f, true_f), 0.25)
+    assert torch.equal(quarter, torch.tensor([1.0, -0.5]).view(1, 2, 1, 1).expand(1, 2, 2, 2))
+    # Pose: a 0.4 rad error about y becomes 0.1 rad, a (2, 0, 0) m translation error 0.5 m.
+    true_T = pose_vec_to_mat(torch.tensor([[0.0, 0.0, 1.0, 0.0, 0.1, 0.0]], dtype=torch.float64))
+    learned_T = pose_vec_to_mat(torch.tensor([[2.0, 0.0, 1.0, 0.0, 0.5, 0.0]], dtype=torch.float64))
+    want = pose_vec_to_mat(torch.tensor([[0.5, 0.0, 1.0, 0.0, 0.2, 0.0]], dtype=torch.float64))
+    assert torch.allclose(synthetic_eval.toward_truth("pose", learned_T, true_T, 0.25), want, atol=1e-12)
+    with pytest.raises(ValueError, match="name: expected one of depth, pose, flow, got 'speed'"):
+        synthetic_eval.toward_truth("speed", learned_T, true_T, 0.5)
 
 
 class _ConstantNets:

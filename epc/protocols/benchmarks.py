@@ -299,13 +299,14 @@ def score_synthetic(args: argparse.Namespace, nets: Networks | None = None) -> d
         raise EvalInputError(f"synthetic: {args.checkpoint} was trained on {config.data.source!r} data")
     train_set, test_set = build_datasets(config)
     result = evaluate_networks(Networks(nets, (config.data.height, config.data.width)), test_set,
-                               config.data.batch_size, truth=args.truth)
+                               config.data.batch_size, truth=args.truth, error_scale=args.error_scale)
     base = baselines(train_set, test_set)
     metrics = {f"{task}.{k}": v for task, values in result.items() for k, v in values.items()}
     metrics.update({f"baseline.{task}.{k}": v for task, values in base.items() for k, v in values.items()})
     return {"task": "synthetic", "benchmark": "held-out synthetic worlds", "metrics": metrics,
             "counts": {"snippets": float(len(test_set)), "sequences": float(len(test_set.sequences))},
-            "protocol": {**SYNTHETIC_PROTOCOL, "segmentation_truth": list(args.truth)}}
+            "protocol": {**SYNTHETIC_PROTOCOL, "segmentation_truth": list(args.truth),
+                         "segmentation_error_scale": args.error_scale}}
 
 
 CHECKPOINT_TASKS = ("depth", "flow", "odometry", "segmentation", "sceneflow", "make3d", "synthetic")

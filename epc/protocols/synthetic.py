@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .. import metrics
-from ..geometry import invert_transform
+from ..geometry import interpolate_transform, invert_transform
 from ..data.synthetic import SyntheticSnippets
 from ..hmp import parse_motion
 from ..runs import Networks
@@ -72,16 +72,34 @@ def segmentation_truth(names: Sequence[str]) -> tuple[str, ...]:
     return names
 
 
+def toward_truth(name: str, learned, true, error_scale: float):
+    """A segmentation input (of SEGMENTATION_INPUTS, as evaluate_networks holds it) with its error
+    against the ground truth scaled by error_scale (0: the truth, 1: unchanged): depths geometrically,
+    true * (learned / true) ** error_scale (relative errors scale), flows linearly, the pose by
+    geometry.interpolate_transform (translation error and rotation-error angle)."""
+    if name == "depth":
+        return tuple(t * (l / t) ** error_scale for l, t in zip(learned, true))
+    if name == "flow":
+        return tuple(t + error_scale * (l - t) for l, t in zip(learned, true))
+    if name == "pose":
+        return interpolate_transform(true, learned, error_scale)
+    raise ValueError(f"name: expected one of {', '.join(SEGMENTATION_INPUTS)}, got {name!r}")
+
+
 def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: int = 4, max_batches: int | None = None,
                       moving_threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD,
-                      truth: Sequence[str] = ()) -> dict[str, dict[str, float]]:
+                      truth: Sequence[str] = (), error_scale: float = 1.0) -> dict[str, dict[str, float]]:
     """All metrics of the networks (an epc.runs.Networks, which puts them in eval mode) on a
     SyntheticSnippets dataset. Returns the eval.json layout.
 
     truth: segmentation inputs (of SEGMENTATION_INPUTS) that the HMP takes from the ground truth
     instead of the networks (both frames' depth, T_{t->t+1}, both flows), to see which input limits
-    the moving mask; the other tasks are scored as always."""
+    the moving mask; the other tasks are scored as always.
+    error_scale: the other inputs moved toward the ground truth so that their errors are this times
+    the networks' (toward_truth): how much better the networks must be for the mask to pass."""
     truth = segmentation_truth(truth)
+    if not (error_scale >= 0 and math.isfinite(error_scale)):
+        raise ValueError(f"error_scale: expected a finite number >= 0, got {error_scale}")
     depth_acc = metrics.MeanAccumulator()
     flows = _FlowSplits()
     confusion = metrics.ConfusionMatrix(2)
@@ -114,12 +132,12 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
             metric_steps.setdefault((k, i - 1), invert_transform(_metric_pose(poses[b:b + 1, 0], scale))[0].numpy())
             seg = {"depth": (depth_t[b:b + 1] * scale, depth_next[b:b + 1] * scale),
                    "pose": step, "flow": (flow_ts[b:b + 1], flow_st[b:b + 1])}
-            if truth:
+            if truth or error_scale != 1.0:
                 seq = dataset.sequences[k]
                 true = {"depth": (item["depth_gt"][None], seq["depth"][i + 1][None]),
                         "pose": torch.from_numpy(_true_step(dataset, k, i)).float()[None],
                         "flow": (item["flow_gt"][None], seq["flow_backward"][i][None])}
-                seg.update({t: true[t] for t in truth})
+                seg = {t: true[t] if t in truth else toward_truth(t, seg[t], true[t], error_scale) for t in seg}
             moving = moving_mask(*seg["depth"], *seg["flow"], item["K"], seg["pose"], moving_threshold)
             confusion.add(item["moving_gt"][0].numpy() > 0.5, moving, scored_pixels(gt))
     return {
