@@ -279,8 +279,9 @@ struct RowTaps {
   RowTaps(int64_t width, unsigned uses)
       : W(width), Wv((width + kSimdWidth<T> - 1) / kSimdWidth<T> * kSimdWidth<T>),
         shifted(Wv, 0), fx(Wv), fy(Wv), moves_x(Wv), moves_y(Wv), valid(Wv),
-        use_pairs_(reads_corners(uses) && (uses & kPixelMajor) == 0 && kPairs && width >= 2),
-        use_index_((uses & (kScatter | kPixelMajor)) != 0 || (reads_corners(uses) && !use_pairs_)),
+        use_pairs_((reads_corners(uses) || (uses & kScatter) != 0) && (uses & kPixelMajor) == 0 && kPairs &&
+                   width >= 2),
+        use_index_((uses & kPixelMajor) != 0 || ((reads_corners(uses) || (uses & kScatter) != 0) && !use_pairs_)),
         use_weight_((uses & (kGather | kScatter | kPixelMajor)) != 0),
         use_fraction_((uses & kFlowGradient) != 0) {
     pair[0].assign(Wv, 0);
@@ -391,13 +392,16 @@ struct RowTaps {
     for (int k = 0; k < 4; ++k) v[k] = corner(plane, k, jb);
   }
 
- private:
+  // Whether the corners go through pair[] and shifted (else index[]).
+  bool uses_pairs() const { return use_pairs_; }
+
   static typename Lanes<T>::Int lanes_at(const std::vector<int32_t>& a, int64_t jb) {
     typename Lanes<T>::Int r;
     std::memcpy(&r, a.data() + jb, sizeof(r));
     return r;
   }
 
+ private:
   static bool reads_corners(unsigned uses) { return (uses & (kGather | kFlowGradient)) != 0; }
 
   bool use_pairs_, use_index_, use_weight_, use_fraction_;
@@ -478,12 +482,26 @@ inline void flow_gradient_row(const RowTaps<T>& taps, const T* a, const T* sampl
   }
 }
 
+// plane[0] += lo and plane[1] += hi as one two-lane read-modify-write.
+template <typename T>
+inline void add_pair(T* plane, T lo, T hi) {
+  typedef T Pair __attribute__((vector_size(2 * sizeof(T))));
+  Pair sum;
+  std::memcpy(&sum, plane, sizeof(sum));
+  sum += Pair{lo, hi};
+  std::memcpy(plane, &sum, sizeof(sum));
+}
+
 // Without a vector scatter (AVX2 and older): the four corner terms of a block of
 // pixels are formed in SIMD registers, a corner outside the image selected to 0 (not
 // multiplied by its zero weight, which would turn a non-finite value into NaN), then
-// added pixel by pixel, the four corners of pixel j before those of pixel j + 1. The
-// stores are scalar, but each is one add; targets that collide (neighbours landing on
-// one pixel) need no special path, since the adds are in program order.
+// added pixel by pixel. The stores are scalar, but each is one add; targets that collide
+// (neighbours landing on one pixel) need no special path, since the adds are in program
+// order. With pairs (W >= 2) each image row's two corners are one two-lane add at the
+// clamped pair (a slot without a corner adds +0, which changes no sum), and the block's
+// even pixels go before its odd ones: along a smooth flow neighbours' pairs overlap by
+// one element, and a read of a pair that the store just before it half wrote waits for
+// that store (store-to-load forwarding fails), while pixels two apart never overlap.
 template <typename T>
 inline void scatter_block(T* plane, const RowTaps<T>& taps, const T* val, int64_t jb, int64_t n) {
   constexpr int64_t N = kSimdWidth<T>;
@@ -491,17 +509,37 @@ inline void scatter_block(T* plane, const RowTaps<T>& taps, const T* val, int64_
   using Mask = typename Lanes<T>::Mask;
   const Simd<T> v = load_partial(val + jb, n);
   const Simd<T> zero = {};
-  T add[4][N];
+  const int64_t lanes = std::min<int64_t>(n, N);
+  Simd<T> term[4];
   for (int k = 0; k < 4; ++k) {
     Int in;
     std::memcpy(&in, taps.inside[k].data() + jb, sizeof(in));
-    store(add[k], __builtin_convertvector(in, Mask) ? load(taps.weight[k].data() + jb) * v : zero);
+    term[k] = __builtin_convertvector(in, Mask) ? load(taps.weight[k].data() + jb) * v : zero;
   }
+  if (taps.uses_pairs()) {
+    // Corners (x0, x1) of row r into the pair's (low, high) slots, swapped where the pair
+    // was shifted to stay inside the row (the corner inside then sits in the other slot).
+    const Mask swap = __builtin_convertvector(RowTaps<T>::lanes_at(taps.shifted, jb), Mask);
+    T lo[2][N], hi[2][N];
+    for (int r = 0; r < 2; ++r) {
+      store(lo[r], swap ? term[2 * r + 1] : term[2 * r]);
+      store(hi[r], swap ? term[2 * r] : term[2 * r + 1]);
+    }
+    const int32_t* p0 = taps.pair[0].data() + jb;
+    const int32_t* p1 = taps.pair[1].data() + jb;
+    for (int64_t parity = 0; parity < 2; ++parity)
+      for (int64_t l = parity; l < lanes; l += 2) {
+        add_pair(plane + p0[l], lo[0][l], hi[0][l]);
+        add_pair(plane + p1[l], lo[1][l], hi[1][l]);
+      }
+    return;
+  }
+  T add[4][N];
+  for (int k = 0; k < 4; ++k) store(add[k], term[k]);
   const int32_t* i0 = taps.index[0].data() + jb;
   const int32_t* i1 = taps.index[1].data() + jb;
   const int32_t* i2 = taps.index[2].data() + jb;
   const int32_t* i3 = taps.index[3].data() + jb;
-  const int64_t lanes = std::min<int64_t>(n, N);
   for (int64_t l = 0; l < lanes; ++l) {
     plane[i0[l]] += add[0][l];
     plane[i1[l]] += add[1][l];

@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 
 import epc_ops
@@ -26,6 +27,30 @@ def test_targets_outside_and_non_finite_flow_are_dropped():
     expected = torch.ones(1, 1, 3, 4)
     expected[0, 0, 0, 0] = expected[0, 0, 1, 1] = expected[0, 0, 2, 2] = expected[0, 0, 2, 3] = 0
     assert torch.equal(out, expected)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_corners_at_the_image_edges_by_hand(dtype):
+    # Sample points whose pair of corners straddles the left or right edge (x0 = -1, x0 = W - 1) or
+    # the top and bottom rows, in two SIMD blocks of a 37-wide row, and neighbours landing half
+    # on each other; every other pixel leaves the image. Binary weights: the sums are exact.
+    H, W = 2, 37
+    values = torch.arange(1, H * W + 1, dtype=dtype).view(1, 1, H, W)
+    flow = torch.zeros(1, 2, H, W, dtype=dtype)
+    flow[0, 0] = -100.0
+    moves = {(0, 0): (-0.5, 0.0), (1, 36): (0.25, 0.5), (0, 20): (-20.75, -0.5), (1, 17): (0.5, 0.0),
+             (1, 18): (0.5, 0.0)}
+    for (i, j), (u, v) in moves.items():
+        flow[0, 0, i, j], flow[0, 1, i, j] = u, v
+    val = lambda i, j: float(values[0, 0, i, j])
+    expected = torch.zeros(1, 1, H, W, dtype=dtype)
+    expected[0, 0, 0, 0] = 0.5 * val(0, 0) + 0.25 * 0.5 * val(0, 20)
+    expected[0, 0, 1, 36] = 0.75 * 0.5 * val(1, 36)
+    expected[0, 0, 0, 36] = 0.0
+    expected[0, 0, 1, 17] = 0.5 * val(1, 17)
+    expected[0, 0, 1, 18] = 0.5 * val(1, 17) + 0.5 * val(1, 18)
+    expected[0, 0, 1, 19] = 0.5 * val(1, 18)
+    assert torch.equal(epc_ops.splat(values, flow), expected)
 
 
 def test_splat_is_the_adjoint_of_warp():
