@@ -3,7 +3,8 @@
 // Each operator has one schema for its forward and one for its backward; the
 // backward takes need_* flags so that it skips a gradient nobody asked for
 // (returning a zero-element tensor in its place). CPU kernels are registered
-// in the operator files, autograd and fake kernels from Python (epc_ops/ops.py).
+// in the operator files, autograd and fake kernels from Python (epc_ops/ops.py), except
+// the warp's autograd formula (csrc/warp.cpp).
 #include <Python.h>
 #include <torch/library.h>
 

@@ -1,6 +1,10 @@
 // Bilinear backward warp (docs/operators.md, "warp"): y = x sampled at p + flow(p).
 #include "pixel_major.h"
 
+#include <torch/csrc/autograd/custom_function.h>
+
+#include <optional>
+
 namespace epc {
 namespace {
 
@@ -87,11 +91,56 @@ std::tuple<at::Tensor, at::Tensor> warp_backward(const at::Tensor& grad_y_in,
   return {grad_x, grad_flow};
 }
 
+// The autograd formula, in C++ rather than Python (epc_ops/ops.py holds the other
+// operators'): at the coarse PWC-Net levels a Python formula's own cost per forward+backward
+// was larger than the kernels' (docs/operators.md). Both calls go through the dispatcher, so
+// the fake kernels trace them for torch.compile.
+class WarpFunction : public torch::autograd::Function<WarpFunction> {
+ public:
+  static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx,
+                                                const at::Tensor& x, const at::Tensor& flow,
+                                                c10::string_view padding_mode) {
+    at::AutoDispatchBelowADInplaceOrView below_autograd;
+    static const auto op = c10::Dispatcher::singleton()
+                               .findSchemaOrThrow("epc::warp", "")
+                               .typed<decltype(warp)>();
+    auto [y, valid] = op.call(x, flow, padding_mode);
+    ctx->save_for_backward({x, flow});
+    ctx->saved_data["padding_mode"] = std::string(padding_mode);
+    ctx->mark_non_differentiable({valid});
+    return {y, valid};
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    static const auto op = c10::Dispatcher::singleton()
+                               .findSchemaOrThrow("epc::warp_backward", "")
+                               .typed<decltype(warp_backward)>();
+    const auto saved = ctx->get_saved_variables();
+    const bool need_x = ctx->needs_input_grad(0), need_flow = ctx->needs_input_grad(1);
+    const std::string padding_mode = ctx->saved_data["padding_mode"].toStringRef();
+    // Below autograd unless the gradient is itself being differentiated (create_graph): only
+    // then is warp_backward's autograd kernel, the refusal, needed, and it runs in Python.
+    std::optional<at::AutoDispatchBelowADInplaceOrView> below_autograd;
+    if (!at::GradMode::is_enabled()) below_autograd.emplace();
+    auto [grad_x, grad_flow] = op.call(grads[0], saved[0], saved[1], padding_mode, need_x, need_flow);
+    return {need_x ? grad_x : at::Tensor(), need_flow ? grad_flow : at::Tensor(), at::Tensor()};
+  }
+};
+
+std::tuple<at::Tensor, at::Tensor> warp_autograd(const at::Tensor& x, const at::Tensor& flow,
+                                                 c10::string_view padding_mode) {
+  const auto out = WarpFunction::apply(x, flow, padding_mode);
+  return {out[0], out[1]};
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(epc, CPU, m) {
   m.impl("warp", &warp);
   m.impl("warp_backward", &warp_backward);
 }
+
+TORCH_LIBRARY_IMPL(epc, Autograd, m) { m.impl("warp", &warp_autograd); }
 
 }  // namespace epc

@@ -5,7 +5,9 @@ torch.ops.epc.{warp, splat, cost_volume, rigid_flow, structural_cost} and of one
 operator each. This module registers, for each operator:
   * a fake kernel, so that torch.compile / FakeTensor can trace it;
   * its autograd formula, calling the backward operator with need_* flags so
-    that no gradient nobody asked for is computed;
+    that no gradient nobody asked for is computed (the warp's is registered in C++,
+    csrc/warp.cpp: a Python formula's own cost was more than the kernels' at the coarse
+    PWC-Net levels);
   * a refusal of double backward (the backward operators are not themselves
     differentiable), with a clear message instead of a silently wrong result.
 The public functions check arguments, then run the C++ kernel for CPU tensors
@@ -62,20 +64,7 @@ def _warp_backward_fake(grad_y, x, flow, padding_mode, need_x, need_flow):
     return _empty_unless(need_x, x), _empty_unless(need_flow, flow)
 
 
-def _warp_setup(ctx, inputs, output):
-    x, flow, ctx.padding_mode = inputs
-    ctx.save_for_backward(x, flow)
-    ctx.mark_non_differentiable(output[1])
-
-
-def _warp_backward(ctx, grad_y, _grad_valid):
-    x, flow = ctx.saved_tensors
-    need_x, need_flow = ctx.needs_input_grad[:2]
-    grad_x, grad_flow = torch.ops.epc.warp_backward(grad_y, x, flow, ctx.padding_mode, need_x, need_flow)
-    return _none_unless(need_x, grad_x), _none_unless(need_flow, grad_flow), None
-
-
-torch.library.register_autograd("epc::warp", _warp_backward, setup_context=_warp_setup)
+# warp's autograd formula is registered in C++ (csrc/warp.cpp): it costs less per call.
 _refuse_double_backward("epc::warp_backward", "warp")
 
 PADDING_MODES = ("zeros", "border")

@@ -72,7 +72,11 @@ def segmentation_truth(names: Sequence[str]) -> tuple[str, ...]:
     return names
 
 
-def toward_truth(name: str, learned, true, error_scale: float):
+SegmentationInput = torch.Tensor | tuple[torch.Tensor, ...]   # a pose (1, 4, 4), or both frames' depths / flows
+
+
+def toward_truth(name: str, learned: SegmentationInput, true: SegmentationInput,
+                 error_scale: float) -> SegmentationInput:
     """A segmentation input (of SEGMENTATION_INPUTS, as evaluate_networks holds it) with its error
     against the ground truth scaled by error_scale (0: the truth, 1: unchanged): depths geometrically,
     true * (learned / true) ** error_scale (relative errors scale), flows linearly, the pose by
