@@ -134,7 +134,7 @@ class TrainConfig:
 
 def preset(name: str) -> TrainConfig:
     """'default' (synthetic, minutes on a CPU), 'synthetic-long' (the same world and networks, about 4x
-    the steps: an hour on 2 CPU cores), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
+    the steps: about half an hour on 2 CPU cores), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
     if name == "default":
         return TrainConfig()
     if name == "synthetic-long":
