@@ -495,9 +495,9 @@ inline void add_pair(T* plane, T lo, T hi) {
 // Without a vector scatter (AVX2 and older): the four corner terms of a block of
 // pixels are formed in SIMD registers, a corner outside the image selected to 0 (not
 // multiplied by its zero weight, which would turn a non-finite value into NaN), then
-// added pixel by pixel. The stores are scalar, but each is one add; targets that collide
-// (neighbours landing on one pixel) need no special path, since the adds are in program
-// order. With pairs (W >= 2) each image row's two corners are one two-lane add at the
+// added pixel by pixel: targets that collide (neighbours landing on one pixel) need no
+// special path, since the adds are in program order. Without pairs (W = 1) each corner is one
+// scalar add. With pairs (W >= 2) each image row's two corners are one two-lane add at the
 // clamped pair (a slot without a corner adds +0, which changes no sum), and the block's
 // even pixels go before its odd ones: along a smooth flow neighbours' pairs overlap by
 // one element, and a read of a pair that the store just before it half wrote waits for

@@ -51,14 +51,15 @@ def interpolate_transform(T0: torch.Tensor, T1: torch.Tensor, s: float) -> torch
     s outside [0, 1] extrapolates. The axis comes from the quaternion's signs, so an exactly 180-degree
     R1 R0^T may take the other of its two axes."""
     m = T1[:, :3, :3] @ T0[:, :3, :3].transpose(1, 2)   # R1 R0^T
-    # Quaternion (w, v) of rel, each |component| from the diagonal, v's signs from the skew part.
+    # Quaternion (w, v) of m, each |component| from the diagonal, v's signs from the skew part.
     trace_terms = torch.stack([1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
                                1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
     q = trace_terms.clamp_min(0).sqrt() / 2
     skew = torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1)
     v = torch.copysign(q[:, 1:], skew)
-    half_angle = torch.atan2(v.norm(dim=-1), q[:, 0])
-    axis = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    v_norm = v.norm(dim=-1, keepdim=True)
+    half_angle = torch.atan2(v_norm[:, 0], q[:, 0])
+    axis = v / v_norm.clamp_min(1e-30)
     angle = 2 * half_angle * s
     zero = torch.zeros_like(angle)
     cross = torch.stack([zero, -axis[:, 2], axis[:, 1], axis[:, 2], zero, -axis[:, 0],

@@ -46,7 +46,6 @@ def test_corners_at_the_image_edges_by_hand(dtype):
     expected = torch.zeros(1, 1, H, W, dtype=dtype)
     expected[0, 0, 0, 0] = 0.5 * val(0, 0) + 0.25 * 0.5 * val(0, 20)
     expected[0, 0, 1, 36] = 0.75 * 0.5 * val(1, 36)
-    expected[0, 0, 0, 36] = 0.0
     expected[0, 0, 1, 17] = 0.5 * val(1, 17)
     expected[0, 0, 1, 18] = 0.5 * val(1, 17) + 0.5 * val(1, 18)
     expected[0, 0, 1, 19] = 0.5 * val(1, 18)
