@@ -17,17 +17,20 @@
 // flow_gradient), and the warp's when a scatter task holds all channels of a
 // batch item (scatter + flow_gradient); the sums are the same either way.
 //
-// The taps of a row are computed once and reused for every channel. They are
-// kept as structure-of-arrays padded to whole SIMD blocks, so the gathers run
-// a block of pixels at a time (AVX-512 masked gathers where available). A
-// corner outside the image is never read (masked), not multiplied by a zero
-// weight: a NaN or inf elsewhere in the plane must not leak into the result.
+// The taps of a row are computed once, a SIMD block of pixels at a time, and
+// reused for every channel. The loops then take a pixel at a time with all of
+// its channels, its four corners as two pairs of horizontal neighbours (Slots);
+// Intel's AVX-512 and one-pixel-wide images take blocks of pixels by index
+// instead (masked gathers). A corner outside the image never reaches the
+// result (masked), not multiplied by a zero weight: a NaN or inf elsewhere in
+// the plane must not leak into it.
 #pragma once
 
 #include "common.h"
 
 #include <algorithm>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 #if defined(__AVX512F__) || defined(__AVX2__) || defined(__SSE2__)
@@ -72,79 +75,78 @@ inline Simd<T> gather_select(const T* plane, const int32_t* index, const int32_t
 #define EPC_AVX512_GATHER_SCATTER 1
 #endif
 
-#if defined(__SSE2__)
-// The pairs (plane[base[l]], plane[base[l] + 1]) of lanes l = 0, 1 in one 128-bit register.
-inline __m128 two_pairs(const float* plane, const int32_t* base) {
-  double first, second;   // memcpy: the pairs are only 4-byte aligned
-  std::memcpy(&first, plane + base[0], sizeof(first));
-  std::memcpy(&second, plane + base[1], sizeof(second));
-  return _mm_castpd_ps(_mm_set_pd(second, first));
-}
-#endif
-
-#if defined(__AVX2__)
-// One 256-bit register of load_pairs (8 floats: one 64-bit load per lane, two shuffles).
-inline void load_pairs256(const float* plane, const int32_t* base, __m256& lo, __m256& hi) {
-  __m128 q[4];
-  for (int h = 0; h < 4; ++h) q[h] = two_pairs(plane, base + 2 * h);
-  // q[h] = (lo, hi) of lanes 2h, 2h + 1; 128-bit halves (q0, q2) and (q1, q3) give, per half,
-  // lanes 0-3 and 4-7 in order after one shuffle.
-  const __m256 a = _mm256_insertf128_ps(_mm256_castps128_ps256(q[0]), q[2], 1);
-  const __m256 b = _mm256_insertf128_ps(_mm256_castps128_ps256(q[1]), q[3], 1);
-  lo = _mm256_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0));
-  hi = _mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1));
-}
-
-// One 256-bit register of load_pairs (4 doubles: one 128-bit load per lane).
-inline void load_pairs256(const double* plane, const int32_t* base, __m256d& lo, __m256d& hi) {
-  const __m256d a = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(plane + base[0])),
-                                         _mm_loadu_pd(plane + base[2]), 1);
-  const __m256d b = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(plane + base[1])),
-                                         _mm_loadu_pd(plane + base[3]), 1);
-  lo = _mm256_unpacklo_pd(a, b);
-  hi = _mm256_unpackhi_pd(a, b);
-}
-#endif
-
-#if defined(__AVX512F__)
-inline __m512 join(const __m256& low, const __m256& high) {
-  return _mm512_castpd_ps(_mm512_insertf64x4(_mm512_castpd256_pd512(_mm256_castps_pd(low)),
-                                             _mm256_castps_pd(high), 1));
-}
-inline __m512d join(const __m256d& low, const __m256d& high) {
-  return _mm512_insertf64x4(_mm512_castpd256_pd512(low), high, 1);
-}
-#endif
-
-// lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1] for one SIMD block: the two
-// horizontally adjacent corners of a bilinear tap in one 8- or 16-byte load per lane
-// instead of two scalar loads (and half the index loads). With AVX-512, two 256-bit halves.
+// The four corners of one pixel's tap as two pairs of horizontal neighbours, the "slots":
+// (plane[p0], plane[p0 + 1], plane[p1], plane[p1 + 1]) with p0, p1 the pairs of image rows
+// y0 and y1 (RowTaps::pair). A pixel is handled whole, all of its channels at once: its
+// taps are read once, each channel's corners are two 2-lane loads at the same offsets, and
+// the arithmetic is on 4-lane vectors. Against blocks of 16 pixels assembled lane by lane
+// from the same pair loads (AMD EPYC, Zen 4, one thread) the warp's backward of a 3-channel
+// 256 x 832 image took 0.72x the time (its scatter and flow gradient share each pixel's
+// taps and reads), a 3-channel splat 0.8x; the forward and a one-channel splat about the same.
 template <typename T>
-inline void load_pairs(const T* plane, const int32_t* base, Simd<T>& lo, Simd<T>& hi) {
-#if defined(__AVX2__)
-  using Half = std::conditional_t<sizeof(T) == 4, __m256, __m256d>;
-  Half l[2], h[2];
-  load_pairs256(plane, base, l[0], h[0]);
-#if defined(__AVX512F__)
-  load_pairs256(plane, base + 32 / sizeof(T), l[1], h[1]);   // the second half's lanes
-  lo = (Simd<T>)join(l[0], l[1]);
-  hi = (Simd<T>)join(h[0], h[1]);
-#else
-  lo = (Simd<T>)l[0], hi = (Simd<T>)h[0];
-#endif
-#elif defined(__SSE2__)
-  if constexpr (sizeof(T) == 4) {
-    const __m128 q[2] = {two_pairs(plane, base), two_pairs(plane, base + 2)};
-    lo = (Simd<T>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(2, 0, 2, 0));
-    hi = (Simd<T>)_mm_shuffle_ps(q[0], q[1], _MM_SHUFFLE(3, 1, 3, 1));
-  } else {
-    const __m128d a = _mm_loadu_pd(plane + base[0]), b = _mm_loadu_pd(plane + base[1]);
-    lo = (Simd<T>)_mm_unpacklo_pd(a, b);
-    hi = (Simd<T>)_mm_unpackhi_pd(a, b);
+struct Slots {
+  typedef T Pair __attribute__((vector_size(2 * sizeof(T))));
+  typedef T Quad __attribute__((vector_size(4 * sizeof(T))));
+  using Bits = std::conditional_t<sizeof(T) == 4, int32_t, int64_t>;
+  typedef Bits Keep __attribute__((vector_size(4 * sizeof(T))));   // all ones: the slot holds a corner
+
+  static Quad load(const T* plane, int32_t p0, int32_t p1) {
+    Pair top, bottom;   // memcpy: the pairs are only element-aligned
+    std::memcpy(&top, plane + p0, sizeof(top));
+    std::memcpy(&bottom, plane + p1, sizeof(bottom));
+    return __builtin_shufflevector(top, bottom, 0, 1, 2, 3);
   }
-#else
-  for (int v = 0; v < kSimdWidth<T>; ++v) lo[v] = plane[base[v]], hi[v] = plane[base[v] + 1];
-#endif
+  static Quad load4(const T* p) {
+    Quad q;
+    std::memcpy(&q, p, sizeof(q));
+    return q;
+  }
+  static Keep load_keep(const Bits* p) {
+    Keep k;
+    std::memcpy(&k, p, sizeof(k));
+    return k;
+  }
+  // The corners where the slot holds one, 0 elsewhere (a NaN in a slot without a corner
+  // must not reach the result, so this is a select, not a product with a zero weight).
+  static Quad kept(const Quad& q, const Keep& keep) { return (Quad)((Keep)q & keep); }
+  // plane[p0, p0 + 1] += q[0, 1], then plane[p1, p1 + 1] += q[2, 3]: two read-modify-writes
+  // in turn, since the two pairs are the same pair where a row is clamped (y0 = -1 or H - 1).
+  static void add(T* plane, int32_t p0, int32_t p1, const Quad& q) {
+    Pair sum;
+    std::memcpy(&sum, plane + p0, sizeof(sum));
+    sum += __builtin_shufflevector(q, q, 0, 1);
+    std::memcpy(plane + p0, &sum, sizeof(sum));
+    std::memcpy(&sum, plane + p1, sizeof(sum));
+    sum += __builtin_shufflevector(q, q, 2, 3);
+    std::memcpy(plane + p1, &sum, sizeof(sum));
+  }
+  // The bilinear sample: the slots' terms, row y0's and row y1's added first.
+  static T sum(const Quad& terms) {
+    const Pair s = __builtin_shufflevector(terms, terms, 0, 1) + __builtin_shufflevector(terms, terms, 2, 3);
+    return s[0] + s[1];
+  }
+};
+
+// (a[0], b[0], a[1], b[1], ...) of the low (kHigh false) or high halves of a and b.
+template <bool kHigh, typename V, size_t... I>
+inline V zip(const V& a, const V& b, std::index_sequence<I...>) {
+  constexpr size_t n = sizeof...(I);
+  return __builtin_shufflevector(a, b, ((I % 2 ? n : 0) + (kHigh ? n / 2 : 0) + I / 2)...);
+}
+
+// Four SIMD blocks of per-pixel values, s[k][l] for pixel l, written pixel by pixel:
+// out[4 * l + k] = s[k][l] (two rounds of zips: (s0, s2) and (s1, s3), then those).
+template <typename V, typename E>
+inline void store_interleaved(const V (&s)[4], E* out) {
+  constexpr size_t n = sizeof(V) / sizeof(E);
+  const auto lanes = std::make_index_sequence<n>{};
+  const V e[2] = {zip<false>(s[0], s[2], lanes), zip<true>(s[0], s[2], lanes)};
+  const V f[2] = {zip<false>(s[1], s[3], lanes), zip<true>(s[1], s[3], lanes)};
+  for (int h = 0; h < 2; ++h) {
+    const V lo = zip<false>(e[h], f[h], lanes), hi = zip<true>(e[h], f[h], lanes);
+    std::memcpy(out + 2 * h * n, &lo, sizeof(V));
+    std::memcpy(out + (2 * h + 1) * n, &hi, sizeof(V));
+  }
 }
 
 // Values of plane[index[v]] where inside[v] != 0, else 0, for one SIMD block.
@@ -246,30 +248,34 @@ inline typename Lanes<T>::Int floor_lanes(const Simd<T>& x) {
 // What a loop reads of RowTaps: fill() writes only those arrays (writing all of them
 // was about half of a one-channel splat's time).
 enum TapUse : unsigned {
-  kGather = 1,       // corners() and weight: the warp, the splat's value gradient
-  kScatter = 2,      // index, inside and weight: the splat, the warp's input gradient
-  kFlowGradient = 4, // corners(), fx, fy, moves_x, moves_y
+  kGather = 1,       // the corners and their weights: the warp, the splat's value gradient
+  kScatter = 2,      // the corners and their weights: the splat, the warp's input gradient
+  kFlowGradient = 4, // the corners, fx, fy, moves_x, moves_y
   kPixelMajor = 8    // index, inside and weight, corners read by index (pixel_major.h)
 };
 
 // The bilinear taps of the sample points p + flow(p) along one image row.
-// Corners k = 0..3 are (y0,x0), (y0,x1), (y1,x0), (y1,x1).
+// Corners k = 0..3 are (y0,x0), (y0,x1), (y1,x0), (y1,x1). A plane-major loop reads them
+// through the slots (Slots<T>) where it can (uses_slots(): W >= 2, not Intel's AVX-512),
+// otherwise by index.
 template <typename T>
 struct RowTaps {
+  using Bits = typename Slots<T>::Bits;
   int64_t W, Wv;                 // row width, padded to whole SIMD blocks
   std::vector<int32_t> index[4];  // in-plane offset, clamped into the plane
   std::vector<int32_t> inside[4]; // -1 if the corner lies in the image, else 0
-  // Rows y0 and y1 read as pairs (x, x + 1) from x = clamp(x0, 0, W - 2) (W >= 2): the pair
+  std::vector<T> weight[4];       // bilinear weight, 0 for a corner outside the image
+  // Slots: rows y0 and y1 read as pairs (x, x + 1) from x = clamp(x0, 0, W - 2): the pair
   // holds both corners, or at x0 = -1 or W - 1 (shifted = -1) the one inside, swapped.
   std::vector<int32_t> pair[2];
   std::vector<int32_t> shifted;
-  std::vector<T> weight[4];       // bilinear weight, 0 for a corner outside the image
+  std::vector<T> slot_weight;     // 4 per pixel: the weight of each slot's corner, 0 for none
+  std::vector<Bits> slot_keep;    // 4 per pixel: all ones where the slot holds a corner inside
   std::vector<T> fx, fy;          // fractional position between the corners
   std::vector<int32_t> moves_x, moves_y;  // -1 where the sample point follows the flow (not clamped/dropped)
-  std::vector<T> valid;           // sample point inside [0,W-1] x [0,H-1]
 
-  // corners() reads pairs of adjacent corners (AVX2 and older, W >= 2) or gathers by index.
-  static constexpr bool kPairs =
+  // Slots on AVX2 and older and on AMD's AVX-512; Intel's AVX-512 gathers by index.
+  static constexpr bool kSlots =
 #if defined(EPC_AVX512_GATHER_SCATTER)
       false;
 #else
@@ -278,14 +284,20 @@ struct RowTaps {
 
   RowTaps(int64_t width, unsigned uses)
       : W(width), Wv((width + kSimdWidth<T> - 1) / kSimdWidth<T> * kSimdWidth<T>),
-        shifted(Wv, 0), fx(Wv), fy(Wv), moves_x(Wv), moves_y(Wv), valid(Wv),
-        use_pairs_((reads_corners(uses) || (uses & kScatter) != 0) && (uses & kPixelMajor) == 0 && kPairs &&
-                   width >= 2),
-        use_index_((uses & kPixelMajor) != 0 || ((reads_corners(uses) || (uses & kScatter) != 0) && !use_pairs_)),
+        fx(Wv), fy(Wv), moves_x(Wv), moves_y(Wv),
+        use_slots_((uses & (kGather | kScatter | kFlowGradient)) != 0 && (uses & kPixelMajor) == 0 &&
+                   kSlots && width >= 2),
+        use_index_((uses & kPixelMajor) != 0 || ((uses & (kGather | kScatter | kFlowGradient)) != 0 && !use_slots_)),
         use_weight_((uses & (kGather | kScatter | kPixelMajor)) != 0),
         use_fraction_((uses & kFlowGradient) != 0) {
-    pair[0].assign(Wv, 0);
-    pair[1].assign(Wv, 0);
+    if (use_slots_) {
+      pair[0].assign(Wv, 0);
+      pair[1].assign(Wv, 0);
+      shifted.assign(Wv, 0);
+      slot_keep.assign(4 * Wv, 0);
+      if (use_weight_) slot_weight.assign(4 * Wv, T(0));
+      return;
+    }
     for (int k = 0; k < 4; ++k) {
       index[k].assign(Wv + kSimdWidth<T>, 0);  // one block more: scatter_add_row reads ahead
       inside[k].assign(Wv, 0);  // padding lanes stay outside forever
@@ -300,18 +312,23 @@ struct RowTaps {
   // itself counts as clamped, so the flow gradient there is zero. valid_row
   // (optional) gets 1 where the point is finite and inside [0,W-1] x [0,H-1].
   void fill(const T* flow_b, int64_t i, int64_t H, bool border, T* valid_row) {
-    if (border) fill_impl<true>(flow_b, i, H);
-    else fill_impl<false>(flow_b, i, H);
-    if (valid_row) std::copy(valid.begin(), valid.begin() + W, valid_row);
+    if (border) fill_impl<true>(flow_b, i, H, valid_row);
+    else fill_impl<false>(flow_b, i, H, valid_row);
   }
+
+  // Whether the loops go through the slots (else index, inside and weight).
+  bool uses_slots() const { return use_slots_; }
 
  private:
   // One SIMD block of pixels at a time, branch-free: comparisons give lane
   // masks, `mask ? a : b` selects per lane. The arrays are padded to whole
   // blocks; lanes past the row end fall outside the image (inside = 0).
   template <bool kBorder>
-  void fill_impl(const T* flow_b, int64_t i, int64_t H) {
+  void fill_impl(const T* flow_b, int64_t i, int64_t H, T* valid_row) {
     using I = typename Lanes<T>::Int;
+    typedef uint32_t U __attribute__((vector_size(sizeof(I))));
+    const I zero_i = {};
+    using Mask = typename Lanes<T>::Mask;
     constexpr int64_t N = kSimdWidth<T>;
     const T* u = flow_b + i * W;
     const T* v = flow_b + H * W + i * W;
@@ -323,7 +340,8 @@ struct RowTaps {
     for (int64_t jb = 0; jb < W; jb += N) {
       Simd<T> x = iota + static_cast<T>(jb) + load_partial(u + jb, W - jb);
       Simd<T> y = static_cast<T>(i) + load_partial(v + jb, W - jb);
-      store(valid.data() + jb, ((x >= 0) & (x <= xmax) & (y >= 0) & (y <= ymax)) ? one : zero);
+      if (valid_row)
+        store_partial(valid_row + jb, ((x >= 0) & (x <= xmax) & (y >= 0) & (y <= ymax)) ? one : zero, W - jb);
       const auto finite = (x - x == 0) & (y - y == 0);  // false for NaN and +-inf
       auto mx = finite, my = finite;
       if constexpr (kBorder) {
@@ -345,24 +363,44 @@ struct RowTaps {
         store_lanes(moves_y.data() + jb, __builtin_convertvector(my & active, I));
       }
       const I x1 = x0 + 1, y1 = y0 + 1;
-      const I inx0 = (x0 >= 0) & (x0 < w32), inx1 = (x1 >= 0) & (x1 < w32);
-      const I iny0 = (y0 >= 0) & (y0 < h32), iny1 = (y1 >= 0) & (y1 < h32);
-      const I sx0 = clamp_lanes(x0, w32 - 1), sx1 = clamp_lanes(x1, w32 - 1);
+      // 0 <= x0 < W as one unsigned comparison (a negative x0 wraps to a large value).
+      const I inx0 = (U)x0 < (U)(zero_i + w32), inx1 = (U)x1 < (U)(zero_i + w32);
+      const I iny0 = (U)y0 < (U)(zero_i + h32), iny1 = (U)y1 < (U)(zero_i + h32);
       const I sy0 = clamp_lanes(y0, h32 - 1) * w32, sy1 = clamp_lanes(y1, h32 - 1) * w32;
       const I in[4] = {iny0 & inx0, iny0 & inx1, iny1 & inx0, iny1 & inx1};
-      const I offset[4] = {sy0 + sx0, sy0 + sx1, sy1 + sx0, sy1 + sx1};
-      const Simd<T> w[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
-      if (use_pairs_) {
-        const I px = clamp_lanes(x0, std::max<int32_t>(w32 - 2, 0));
+      Simd<T> w[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
+      Mask keep[4];
+      for (int k = 0; k < 4; ++k) {
+        keep[k] = __builtin_convertvector(in[k], Mask);
+        w[k] = keep[k] ? w[k] : zero;
+      }
+      if (use_slots_) {
+        const I px = clamp_lanes(x0, w32 - 2);
+        const I swap = x0 != px;
         store_lanes(pair[0].data() + jb, sy0 + px);
         store_lanes(pair[1].data() + jb, sy1 + px);
-        store_lanes(shifted.data() + jb, x0 != px);
+        store_lanes(shifted.data() + jb, swap);
+        // Corner (row r, x0) goes to slot 2r, (r, x1) to 2r + 1; swapped where shifted.
+        const Mask swapped = __builtin_convertvector(swap, Mask);
+        Mask slot_keep_block[4];
+        Simd<T> slot_weight_block[4];
+        for (int r = 0; r < 2; ++r)
+          for (int side = 0; side < 2; ++side) {
+            const int k = 2 * r + side, other = 2 * r + 1 - side;
+            slot_keep_block[k] = swapped ? keep[other] : keep[k];
+            slot_weight_block[k] = swapped ? w[other] : w[k];
+          }
+        static_assert(sizeof(Bits) == sizeof(T), "a slot's mask has its value's width");
+        store_interleaved(slot_keep_block, slot_keep.data() + 4 * jb);
+        if (use_weight_) store_interleaved(slot_weight_block, slot_weight.data() + 4 * jb);
+        continue;
       }
+      const I sx0 = clamp_lanes(x0, w32 - 1), sx1 = clamp_lanes(x1, w32 - 1);
+      const I offset[4] = {sy0 + sx0, sy0 + sx1, sy1 + sx0, sy1 + sx1};
       for (int k = 0; k < 4; ++k) {
         if (use_index_) store_lanes(index[k].data() + jb, offset[k]);
         store_lanes(inside[k].data() + jb, in[k]);
-        if (use_weight_)
-          store(weight[k].data() + jb, __builtin_convertvector(in[k], typename Lanes<T>::Mask) ? w[k] : zero);
+        if (use_weight_) store(weight[k].data() + jb, w[k]);
       }
     }
   }
@@ -372,28 +410,10 @@ struct RowTaps {
     return masked_gather(plane, index[k].data() + jb, inside[k].data() + jb);
   }
 
-  // The four corners' values of one block, 0 where a corner is outside the image.
+  // The four corners' values of one block by index, 0 where a corner is outside the image.
   void corners(const T* plane, int64_t jb, Simd<T> (&v)[4]) const {
-#if !defined(EPC_AVX512_GATHER_SCATTER)   // else Intel's masked gathers: faster than pairs of loads
-    if (use_pairs_) {
-      using Mask = typename Lanes<T>::Mask;
-      const Mask swap = __builtin_convertvector(lanes_at(shifted, jb), Mask);
-      for (int r = 0; r < 2; ++r) {
-        Simd<T> lo, hi;
-        load_pairs(plane, pair[r].data() + jb, lo, hi);
-        const Mask in0 = __builtin_convertvector(lanes_at(inside[2 * r], jb), Mask);
-        const Mask in1 = __builtin_convertvector(lanes_at(inside[2 * r + 1], jb), Mask);
-        v[2 * r] = in0 ? (swap ? hi : lo) : Simd<T>{};
-        v[2 * r + 1] = in1 ? (swap ? lo : hi) : Simd<T>{};
-      }
-      return;
-    }
-#endif
     for (int k = 0; k < 4; ++k) v[k] = corner(plane, k, jb);
   }
-
-  // Whether the corners go through pair[] and shifted (else index[]).
-  bool uses_pairs() const { return use_pairs_; }
 
   static typename Lanes<T>::Int lanes_at(const std::vector<int32_t>& a, int64_t jb) {
     typename Lanes<T>::Int r;
@@ -402,9 +422,7 @@ struct RowTaps {
   }
 
  private:
-  static bool reads_corners(unsigned uses) { return (uses & (kGather | kFlowGradient)) != 0; }
-
-  bool use_pairs_, use_index_, use_weight_, use_fraction_;
+  bool use_slots_, use_index_, use_weight_, use_fraction_;
 };
 
 // Offsets into a plane must fit the 32-bit indices of the gathers.
@@ -413,12 +431,62 @@ inline void check_plane_size(int64_t H, int64_t W, const char* op) {
               H, " x ", W);
 }
 
-// The bilinear sample of one block from its four corner values.
+// The bilinear sample of one block from its four corner values (by index).
 template <typename T>
 inline Simd<T> interpolate(const RowTaps<T>& taps, const Simd<T> (&v)[4], int64_t jb) {
   Simd<T> acc = load(taps.weight[0].data() + jb) * v[0];
   for (int k = 1; k < 4; ++k) acc += load(taps.weight[k].data() + jb) * v[k];
   return acc;
+}
+
+// One pixel's slots (taps filled with uses_slots()).
+template <typename T>
+struct PixelSlots {
+  int32_t p0, p1;
+  typename Slots<T>::Keep keep;
+  PixelSlots(const RowTaps<T>& taps, int64_t j)
+      : p0(taps.pair[0][j]), p1(taps.pair[1][j]), keep(Slots<T>::load_keep(taps.slot_keep.data() + 4 * j)) {}
+  typename Slots<T>::Quad corners(const T* plane) const { return Slots<T>::kept(Slots<T>::load(plane, p0, p1), keep); }
+  bool all_kept() const { return (keep[0] & keep[1] & keep[2] & keep[3]) != 0; }
+};
+
+// body(std::integral_constant<int64_t, C>) for C = 1..4, else body(integral_constant 0): the
+// per-pixel loops over channels unrolled for the usual counts (with the count known only
+// at run time a one-channel splat took 1.2x longer), kC = 0 meaning "C, at run time".
+template <typename F>
+inline void with_channel_count(int64_t C, const F& body) {
+  switch (C) {
+    case 1: return body(std::integral_constant<int64_t, 1>{});
+    case 2: return body(std::integral_constant<int64_t, 2>{});
+    case 3: return body(std::integral_constant<int64_t, 3>{});
+    case 4: return body(std::integral_constant<int64_t, 4>{});
+    default: return body(std::integral_constant<int64_t, 0>{});
+  }
+}
+
+// dst[c * HW + j] = bilinear sample of src[c * HW + ...] for the row's pixels j and channels
+// c < C (kC: with_channel_count). A pixel with all four corners inside the image skips the
+// select: its two pairs are both corners.
+template <int64_t kC, typename T>
+inline void gather_row_slots(const RowTaps<T>& taps, const T* src, int64_t C, int64_t HW, T* dst) {
+  using Pair = typename Slots<T>::Pair;
+  const int64_t n = kC ? kC : C;
+  for (int64_t j = 0; j < taps.W; ++j) {
+    const PixelSlots<T> px(taps, j);
+    const auto w = Slots<T>::load4(taps.slot_weight.data() + 4 * j);
+    if (px.all_kept()) {
+      const Pair w_top = __builtin_shufflevector(w, w, 0, 1), w_bottom = __builtin_shufflevector(w, w, 2, 3);
+      for (int64_t c = 0; c < n; ++c) {
+        Pair top, bottom;
+        std::memcpy(&top, src + c * HW + px.p0, sizeof(top));
+        std::memcpy(&bottom, src + c * HW + px.p1, sizeof(bottom));
+        const Pair s = top * w_top + bottom * w_bottom;
+        dst[c * HW + j] = s[0] + s[1];
+      }
+      continue;
+    }
+    for (int64_t c = 0; c < n; ++c) dst[c * HW + j] = Slots<T>::sum(px.corners(src + c * HW) * w);
+  }
 }
 
 // out (B,C,H,W): out[b,c,p] = bilinear sample of src[b,c] at p + flow[b,:,p].
@@ -433,6 +501,12 @@ void gather_planes(const T* src, const T* flow, T* out, T* valid, int64_t B, int
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / H, i = r % H;
       taps.fill(flow + b * 2 * HW, i, H, border, valid ? valid + b * HW + i * W : nullptr);
+      if (taps.uses_slots()) {
+        with_channel_count(C, [&](auto kC) {
+          gather_row_slots<kC()>(taps, src + b * C * HW, C, HW, out + b * C * HW + i * W);
+        });
+        continue;
+      }
       for (int64_t c = 0; c < C; ++c) {
         const T* plane = src + (b * C + c) * HW;
         T* dst = out + (b * C + c) * HW + i * W;
@@ -446,17 +520,119 @@ void gather_planes(const T* src, const T* flow, T* out, T* valid, int64_t B, int
   });
 }
 
+// Elements 0, 2, 4, ... (kOdd false) or 1, 3, 5, ... of a followed by b.
+template <bool kOdd, typename V, size_t... I>
+inline V unzip(const V& a, const V& b, std::index_sequence<I...>) {
+  return __builtin_shufflevector(a, b, (2 * I + (kOdd ? 1 : 0))...);
+}
+
+// The per-pixel values at[4 * (jb + l) + k] of one block of pixels, one vector per slot k.
+template <typename T>
+inline void load_unzipped(const T* at, Simd<T> (&s)[4]) {
+  constexpr int64_t N = kSimdWidth<T>;
+  const auto lanes = std::make_index_sequence<N>{};
+  Simd<T> q[4];
+  for (int h = 0; h < 4; ++h) q[h] = load(at + h * N);
+  const Simd<T> even[2] = {unzip<false>(q[0], q[1], lanes), unzip<false>(q[2], q[3], lanes)};
+  const Simd<T> odd[2] = {unzip<true>(q[0], q[1], lanes), unzip<true>(q[2], q[3], lanes)};
+  s[0] = unzip<false>(even[0], even[1], lanes);
+  s[1] = unzip<false>(odd[0], odd[1], lanes);
+  s[2] = unzip<true>(even[0], even[1], lanes);
+  s[3] = unzip<true>(odd[0], odd[1], lanes);
+}
+
+// grad_flow's row from sums[4 * j ...], the slots' values weighted by the a of every
+// channel and summed over channels: d/dx and d/dy of the bilinear form at (fx, fy), the
+// slots put back in corner order where shifted, zero where the point does not move. A
+// block of pixels at a time, the sums unzipped into one vector per slot. sums must be
+// readable to 4 * taps.Wv. With a_row (one channel) the sums are the slots' values alone,
+// multiplied by a here, and `gathered` (if given) gets their bilinear sample.
+template <typename T>
+inline void flow_gradient_from_sums(const RowTaps<T>& taps, const T* sums, T* gu, T* gv,
+                                    const T* a_row = nullptr, T* gathered = nullptr) {
+  using Mask = typename Lanes<T>::Mask;
+  constexpr int64_t N = kSimdWidth<T>;
+  for (int64_t jb = 0; jb < taps.W; jb += N) {
+    const int64_t n = taps.W - jb;
+    Simd<T> s[4];
+    load_unzipped(sums + 4 * jb, s);
+    if (a_row) {
+      if (gathered) {
+        Simd<T> w[4];
+        load_unzipped(taps.slot_weight.data() + 4 * jb, w);
+        store_partial(gathered + jb, (w[0] * s[0] + w[2] * s[2]) + (w[1] * s[1] + w[3] * s[3]), n);
+      }
+      const Simd<T> a = load_partial(a_row + jb, n);
+      for (int k = 0; k < 4; ++k) s[k] *= a;
+    }
+    const Mask swap = __builtin_convertvector(RowTaps<T>::lanes_at(taps.shifted, jb), Mask);
+    for (int r = 0; r < 2; ++r) {
+      const Simd<T> lo = s[2 * r], hi = s[2 * r + 1];
+      s[2 * r] = swap ? hi : lo;
+      s[2 * r + 1] = swap ? lo : hi;
+    }
+    const Simd<T> ax = load(taps.fx.data() + jb), ay = load(taps.fy.data() + jb);
+    const Simd<T> du = (1 - ay) * (s[1] - s[0]) + ay * (s[3] - s[2]);
+    const Simd<T> dv = (1 - ax) * (s[2] - s[0]) + ax * (s[3] - s[1]);
+    const Mask mx = __builtin_convertvector(RowTaps<T>::lanes_at(taps.moves_x, jb), Mask);
+    const Mask my = __builtin_convertvector(RowTaps<T>::lanes_at(taps.moves_y, jb), Mask);
+    store_partial(gu + jb, mx ? du : Simd<T>{}, n);
+    store_partial(gv + jb, my ? dv : Simd<T>{}, n);
+  }
+}
+
+// sums[4 * j ...] = sum over channels c < C of a_row[c * HW + j] * the slots of
+// sampled[c * HW + ...] at pixel j (flow_gradient_from_sums turns them into the flow
+// gradient); with kGathered also gathered[c * HW + j] = the bilinear sample, from the same
+// corner reads.
+template <bool kGathered, int64_t kC, typename T>
+inline void flow_sums_row_slots(const RowTaps<T>& taps, const T* a_row, const T* sampled, int64_t C,
+                                int64_t HW, T* sums, T* gathered) {
+  const int64_t n = kC ? kC : C;
+  for (int64_t j = 0; j < taps.W; ++j) {
+    const PixelSlots<T> px(taps, j);
+    typename Slots<T>::Quad sum = {};
+    for (int64_t c = 0; c < n; ++c) {
+      const auto v = px.corners(sampled + c * HW);
+      sum += a_row[c * HW + j] * v;
+      if constexpr (kGathered)
+        gathered[c * HW + j] = Slots<T>::sum(v * Slots<T>::load4(taps.slot_weight.data() + 4 * j));
+    }
+    std::memcpy(sums + 4 * j, &sum, sizeof(sum));
+  }
+}
+
 // Row i of batch item b of the flow gradient (taps filled for it): grad_flow[b,:,i,:] =
 // sum over c of a[b,c] * d(bilinear sample of sampled[b,c])/dx, /dy, zero where the point
-// does not move; gx, gy are scratch rows of taps.Wv. With `gathered` it also writes the
-// bilinear samples of sampled[b,c] there (gather_planes), from the same corner reads
-// (kGathered: a compile-time choice, so the plain flow gradient's loop has no branch).
+// does not move; gx, gy are scratch rows of taps.Wv (4 * taps.Wv with slots). With
+// `gathered` it also writes the bilinear samples of sampled[b,c] there (gather_planes), from
+// the same corner reads (kGathered: a compile-time choice, so the plain flow gradient's
+// loop has no branch).
 template <bool kGathered, typename T>
 inline void flow_gradient_row(const RowTaps<T>& taps, const T* a, const T* sampled, int64_t b,
                               int64_t i, int64_t C, int64_t HW, T* gx, T* gy, T* grad_flow,
                               T* gathered) {
   constexpr int64_t VB = kSimdWidth<T>;
   const int64_t W = taps.W;
+  T* gu = grad_flow + b * 2 * HW + i * W;
+  T* gv = gu + HW;
+  if (taps.uses_slots() && C == 1) {   // the corners alone per pixel, the rest in SIMD blocks
+    const T* plane = sampled + b * HW;
+    for (int64_t j = 0; j < W; ++j) {
+      const auto v = PixelSlots<T>(taps, j).corners(plane);
+      std::memcpy(gx + 4 * j, &v, sizeof(v));
+    }
+    flow_gradient_from_sums(taps, gx, gu, gv, a + b * HW + i * W, kGathered ? gathered + b * HW + i * W : nullptr);
+    return;
+  }
+  if (taps.uses_slots()) {
+    with_channel_count(C, [&](auto kC) {
+      flow_sums_row_slots<kGathered, kC()>(taps, a + b * C * HW + i * W, sampled + b * C * HW, C, HW,
+                                           gx, kGathered ? gathered + b * C * HW + i * W : nullptr);
+    });
+    flow_gradient_from_sums(taps, gx, gu, gv);
+    return;
+  }
   std::fill(gx, gx + taps.Wv, T(0));
   std::fill(gy, gy + taps.Wv, T(0));
   for (int64_t c = 0; c < C; ++c) {
@@ -474,34 +650,43 @@ inline void flow_gradient_row(const RowTaps<T>& taps, const T* a, const T* sampl
       if constexpr (kGathered) store_partial(out + jb, interpolate(taps, v, jb), W - jb);
     }
   }
-  T* gu = grad_flow + b * 2 * HW + i * W;
-  T* gv = gu + HW;
   for (int64_t j = 0; j < W; ++j) {
     gu[j] = taps.moves_x[j] ? gx[j] : T(0);
     gv[j] = taps.moves_y[j] ? gy[j] : T(0);
   }
 }
 
-// plane[0] += lo and plane[1] += hi as one two-lane read-modify-write.
-template <typename T>
-inline void add_pair(T* plane, T lo, T hi) {
-  typedef T Pair __attribute__((vector_size(2 * sizeof(T))));
-  Pair sum;
-  std::memcpy(&sum, plane, sizeof(sum));
-  sum += Pair{lo, hi};
-  std::memcpy(plane, &sum, sizeof(sum));
+// Row i of planes c_begin..c_begin + C of batch item b scattered through the slots:
+// out[c, corners] += weight * values[c, p] (kC: with_channel_count). A pixel's terms are
+// formed as one 4-lane vector, a slot without a corner selected to 0 (not multiplied by its
+// zero weight, which would turn a non-finite value into NaN), and added as two pair
+// read-modify-writes. In each block of 16 pixels the even ones go before the odd ones:
+// along a smooth flow neighbours' pairs overlap by one element, and a read of a pair that
+// the store just before it half wrote waits for that store (store-to-load forwarding
+// fails), while pixels two apart never overlap. With kSums it also forms the flow
+// gradient's sums (flow_sums_row_slots, a = values) from sampled's corners.
+template <bool kSums, int64_t kC, typename T>
+inline void scatter_row_slots(const RowTaps<T>& taps, const T* values, T* out, int64_t C, int64_t HW,
+                              int64_t i, const T* sampled, T* sums) {
+  const int64_t W = taps.W, n = kC ? kC : C;
+  constexpr int64_t kBlock = 16;
+  for (int64_t jb = 0; jb < W; jb += kBlock)
+    for (int64_t parity = 0; parity < 2; ++parity)
+      for (int64_t j = jb + parity; j < std::min(W, jb + kBlock); j += 2) {
+        const PixelSlots<T> px(taps, j);
+        const auto w = Slots<T>::load4(taps.slot_weight.data() + 4 * j);
+        typename Slots<T>::Quad sum = {};
+        for (int64_t c = 0; c < n; ++c) {
+          const T value = values[c * HW + i * W + j];
+          Slots<T>::add(out + c * HW, px.p0, px.p1, Slots<T>::kept(value * w, px.keep));
+          if constexpr (kSums) sum += value * px.corners(sampled + c * HW);
+        }
+        if constexpr (kSums) std::memcpy(sums + 4 * j, &sum, sizeof(sum));
+      }
 }
 
-// Without a vector scatter (AVX2 and older): the four corner terms of a block of
-// pixels are formed in SIMD registers, a corner outside the image selected to 0 (not
-// multiplied by its zero weight, which would turn a non-finite value into NaN), then
-// added pixel by pixel: targets that collide (neighbours landing on one pixel) need no
-// special path, since the adds are in program order. Without pairs (W = 1) each corner is one
-// scalar add. With pairs (W >= 2) each image row's two corners are one two-lane add at the
-// clamped pair (a slot without a corner adds +0, which changes no sum), and the block's
-// even pixels go before its odd ones: along a smooth flow neighbours' pairs overlap by
-// one element, and a read of a pair that the store just before it half wrote waits for
-// that store (store-to-load forwarding fails), while pixels two apart never overlap.
+// Without a vector scatter, by index (W = 1): each corner's term formed in SIMD registers,
+// a corner outside the image selected to 0, then added pixel by pixel in program order.
 template <typename T>
 inline void scatter_block(T* plane, const RowTaps<T>& taps, const T* val, int64_t jb, int64_t n) {
   constexpr int64_t N = kSimdWidth<T>;
@@ -510,32 +695,12 @@ inline void scatter_block(T* plane, const RowTaps<T>& taps, const T* val, int64_
   const Simd<T> v = load_partial(val + jb, n);
   const Simd<T> zero = {};
   const int64_t lanes = std::min<int64_t>(n, N);
-  Simd<T> term[4];
+  T add[4][N];
   for (int k = 0; k < 4; ++k) {
     Int in;
     std::memcpy(&in, taps.inside[k].data() + jb, sizeof(in));
-    term[k] = __builtin_convertvector(in, Mask) ? load(taps.weight[k].data() + jb) * v : zero;
+    store(add[k], __builtin_convertvector(in, Mask) ? load(taps.weight[k].data() + jb) * v : zero);
   }
-  if (taps.uses_pairs()) {
-    // Corners (x0, x1) of row r into the pair's (low, high) slots, swapped where the pair
-    // was shifted to stay inside the row (the corner inside then sits in the other slot).
-    const Mask swap = __builtin_convertvector(RowTaps<T>::lanes_at(taps.shifted, jb), Mask);
-    T lo[2][N], hi[2][N];
-    for (int r = 0; r < 2; ++r) {
-      store(lo[r], swap ? term[2 * r + 1] : term[2 * r]);
-      store(hi[r], swap ? term[2 * r] : term[2 * r + 1]);
-    }
-    const int32_t* p0 = taps.pair[0].data() + jb;
-    const int32_t* p1 = taps.pair[1].data() + jb;
-    for (int64_t parity = 0; parity < 2; ++parity)
-      for (int64_t l = parity; l < lanes; l += 2) {
-        add_pair(plane + p0[l], lo[0][l], hi[0][l]);
-        add_pair(plane + p1[l], lo[1][l], hi[1][l]);
-      }
-    return;
-  }
-  T add[4][N];
-  for (int k = 0; k < 4; ++k) store(add[k], term[k]);
   const int32_t* i0 = taps.index[0].data() + jb;
   const int32_t* i1 = taps.index[1].data() + jb;
   const int32_t* i2 = taps.index[2].data() + jb;
@@ -575,12 +740,28 @@ void scatter_planes(const T* values, const T* flow, T* out, int64_t B, int64_t C
   if (C == 0) return;
   at::parallel_for(0, B * groups, 1, [&](int64_t begin, int64_t end) {
     RowTaps<T> taps(W, kScatter | (grad_flow ? kFlowGradient : 0u));
-    std::vector<T> gx(grad_flow ? taps.Wv : 0), gy(grad_flow ? taps.Wv : 0);
+    std::vector<T> gx(grad_flow ? 4 * taps.Wv : 0), gy(grad_flow ? taps.Wv : 0);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t b = task / groups, g = task % groups;
       const int64_t c_begin = g * group_size, c_end = std::min(C, c_begin + group_size);
       for (int64_t i = 0; c_begin < c_end && i < H; ++i) {
         taps.fill(flow + b * 2 * HW, i, H, border, nullptr);
+        if (taps.uses_slots()) {   // with the flow gradient's sums from the same corner reads
+          const int64_t offset = (b * C + c_begin) * HW;
+          with_channel_count(c_end - c_begin, [&](auto kC) {
+            if (grad_flow)
+              scatter_row_slots<true, kC()>(taps, values + offset, out + offset, c_end - c_begin, HW, i,
+                                            sampled + offset, gx.data());
+            else
+              scatter_row_slots<false, kC()>(taps, values + offset, out + offset, c_end - c_begin, HW, i,
+                                             static_cast<const T*>(nullptr), static_cast<T*>(nullptr));
+          });
+          if (grad_flow) {
+            T* gu = grad_flow + b * 2 * HW + i * W;
+            flow_gradient_from_sums(taps, gx.data(), gu, gu + HW);
+          }
+          continue;
+        }
         for (int64_t c = c_begin; c < c_end; ++c) {
           const T* val = values + (b * C + c) * HW + i * W;
           T* plane = out + (b * C + c) * HW;
@@ -620,7 +801,7 @@ void flow_gradient(const T* a, const T* sampled, const T* flow, T* grad_flow, in
   const int64_t HW = H * W;
   parallel_rows(B * H, (C + 4) * W, [&](int64_t begin, int64_t end) {
     RowTaps<T> taps(W, kFlowGradient | (gathered ? kGather : 0u));
-    std::vector<T> gx(taps.Wv), gy(taps.Wv);
+    std::vector<T> gx(4 * taps.Wv), gy(taps.Wv);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / H, i = r % H;
       taps.fill(flow + b * 2 * HW, i, H, border, nullptr);
