@@ -271,6 +271,7 @@ struct RowTaps {
   std::vector<int32_t> shifted;
   std::vector<T> slot_weight;     // 4 per pixel: the weight of each slot's corner, 0 for none
   std::vector<Bits> slot_keep;    // 4 per pixel: all ones where the slot holds a corner inside
+  std::vector<int32_t> whole;     // -1 where all four corners are inside (every slot kept)
   std::vector<T> fx, fy;          // fractional position between the corners
   std::vector<int32_t> moves_x, moves_y;  // -1 where the sample point follows the flow (not clamped/dropped)
 
@@ -294,6 +295,7 @@ struct RowTaps {
       pair[0].assign(Wv, 0);
       pair[1].assign(Wv, 0);
       shifted.assign(Wv, 0);
+      whole.assign(Wv, 0);
       slot_keep.assign(4 * Wv, 0);
       if (use_weight_) slot_weight.assign(4 * Wv, T(0));
       return;
@@ -380,6 +382,7 @@ struct RowTaps {
         store_lanes(pair[0].data() + jb, sy0 + px);
         store_lanes(pair[1].data() + jb, sy1 + px);
         store_lanes(shifted.data() + jb, swap);
+        store_lanes(whole.data() + jb, in[0] & in[1] & in[2] & in[3]);
         // Corner (row r, x0) goes to slot 2r, (r, x1) to 2r + 1; swapped where shifted.
         const Mask swapped = __builtin_convertvector(swap, Mask);
         Mask slot_keep_block[4];
@@ -447,7 +450,6 @@ struct PixelSlots {
   PixelSlots(const RowTaps<T>& taps, int64_t j)
       : p0(taps.pair[0][j]), p1(taps.pair[1][j]), keep(Slots<T>::load_keep(taps.slot_keep.data() + 4 * j)) {}
   typename Slots<T>::Quad corners(const T* plane) const { return Slots<T>::kept(Slots<T>::load(plane, p0, p1), keep); }
-  bool all_kept() const { return (keep[0] & keep[1] & keep[2] & keep[3]) != 0; }
 };
 
 // body(std::integral_constant<int64_t, C>) for C = 1..4, else body(integral_constant 0): the
@@ -472,19 +474,20 @@ inline void gather_row_slots(const RowTaps<T>& taps, const T* src, int64_t C, in
   using Pair = typename Slots<T>::Pair;
   const int64_t n = kC ? kC : C;
   for (int64_t j = 0; j < taps.W; ++j) {
-    const PixelSlots<T> px(taps, j);
     const auto w = Slots<T>::load4(taps.slot_weight.data() + 4 * j);
-    if (px.all_kept()) {
+    if (taps.whole[j]) {
+      const int32_t p0 = taps.pair[0][j], p1 = taps.pair[1][j];
       const Pair w_top = __builtin_shufflevector(w, w, 0, 1), w_bottom = __builtin_shufflevector(w, w, 2, 3);
       for (int64_t c = 0; c < n; ++c) {
         Pair top, bottom;
-        std::memcpy(&top, src + c * HW + px.p0, sizeof(top));
-        std::memcpy(&bottom, src + c * HW + px.p1, sizeof(bottom));
+        std::memcpy(&top, src + c * HW + p0, sizeof(top));
+        std::memcpy(&bottom, src + c * HW + p1, sizeof(bottom));
         const Pair s = top * w_top + bottom * w_bottom;
         dst[c * HW + j] = s[0] + s[1];
       }
       continue;
     }
+    const PixelSlots<T> px(taps, j);
     for (int64_t c = 0; c < n; ++c) dst[c * HW + j] = Slots<T>::sum(px.corners(src + c * HW) * w);
   }
 }

@@ -17,7 +17,12 @@
 #include "common.h"
 
 #include <algorithm>
+#include <utility>
 #include <vector>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 namespace epc {
 namespace {
@@ -27,36 +32,105 @@ constexpr int64_t kBlock = kSimdWidth<T>;  // pixels per SIMD block
 
 int64_t round_up(int64_t n, int64_t m) { return (n + m - 1) / m * m; }
 
+// A zeroed buffer of n values starting at a 64-byte boundary (with rows a whole number of
+// SIMD blocks long, every block load is aligned), followed by one spare SIMD block:
+// ShiftedBlocks reads up to a block past the last row's padding.
+template <typename T>
+class Scratch {
+ public:
+  explicit Scratch(int64_t n) : storage_(n + kSimdWidth<T> + 64 / sizeof(T)) {
+    const auto address = reinterpret_cast<uintptr_t>(storage_.data());
+    data_ = storage_.data() + ((64 - address % 64) % 64) / sizeof(T);
+  }
+  T* data() { return data_; }
+
+ private:
+  std::vector<T> storage_;
+  T* data_;
+};
+
 // Copies row `i` of every channel of a (C, H, W) map into dst (C rows of
 // `pitch` values) at column offset `left`. The columns around it are never
-// written, so a buffer that starts zeroed keeps its zero padding.
+// written, so a buffer that starts zeroed keeps its zero padding. Row i + 1, the one the
+// next output row copies, is requested from memory meanwhile: C short runs a plane apart
+// are too short for the hardware prefetchers, and the copies waited on memory.
 template <typename T>
 void copy_rows(T* dst, const T* src, int64_t C, int64_t H, int64_t W, int64_t i, int64_t left,
                int64_t pitch) {
-  for (int64_t c = 0; c < C; ++c)
-    std::copy(src + (c * H + i) * W, src + (c * H + i) * W + W, dst + c * pitch + left);
+  for (int64_t c = 0; c < C; ++c) {
+    const T* row = src + (c * H + i) * W;
+    if (i + 1 < H)
+      for (int64_t j = 0; j < W; j += 64 / sizeof(T)) __builtin_prefetch(row + W + j);
+    std::copy(row, row + W, dst + c * pitch + left);
+  }
 }
+
+// Elements r .. r + VB - 1 of the blocks lo, hi laid end to end.
+template <int r, typename V, size_t... I>
+inline V shift_down(const V& lo, const V& hi, std::index_sequence<I...>) {
+  return __builtin_shufflevector(lo, hi, (I + r)...);
+}
+
+// The SIMD blocks at p + t for t = 0, 1, ..., TILE - 1, from whole blocks at p, p + VB, ...
+// and in-register shifts: the blocks at p + t for t not a multiple of VB straddle two
+// cache lines, and a load that does costs two (with 9 such loads per channel the cost
+// volume's loops waited on loads rather than on multiplies). p + k VB is read for
+// k <= (TILE - 1) / VB + 1.
+template <typename T, int TILE>
+struct ShiftedBlocks {
+  static constexpr int VB = kSimdWidth<T>;
+  static constexpr int kBlocks = (TILE - 1) / VB + 2;
+  Simd<T> block[kBlocks];
+  explicit ShiftedBlocks(const T* p) {
+    for (int k = 0; k < kBlocks; ++k) block[k] = load(p + k * VB);
+  }
+  template <int t>
+  Simd<T> at() const {
+    constexpr int q = t / VB, r = t % VB;
+    if constexpr (r == 0) {
+      return block[q];
+    } else {
+#if defined(__AVX512F__)
+      // valignd / valignq: an immediate shift, where GCC's general shuffle takes an index
+      // register that it reloads for every use.
+      if constexpr (sizeof(T) == 4)
+        return (Simd<T>)_mm512_alignr_epi32((__m512i)block[q + 1], (__m512i)block[q], r);
+      else
+        return (Simd<T>)_mm512_alignr_epi64((__m512i)block[q + 1], (__m512i)block[q], r);
+#else
+      return shift_down<r>(block[q], block[q + 1], std::make_index_sequence<VB>{});
+#endif
+    }
+  }
+};
 
 // acc[t] = sum_c a[c*pitch_a + (0..VB)] * b[c*pitch_b + t + (0..VB)], t < TILE.
 template <typename T, int TILE>
 inline void correlate_tile(const T* a, int64_t pitch_a, const T* b, int64_t pitch_b, int64_t C,
                            Simd<T> (&acc)[TILE]) {
-  for (int t = 0; t < TILE; ++t) acc[t] = Simd<T>{};
+  Simd<T> sum[TILE] = {};   // a local array, so that GCC keeps it in registers
   for (int64_t c = 0; c < C; ++c) {
     const Simd<T> av = load(a + c * pitch_a);
-    const T* bc = b + c * pitch_b;
-    for (int t = 0; t < TILE; ++t) acc[t] += av * load(bc + t);
+    const ShiftedBlocks<T, TILE> bc(b + c * pitch_b);
+    [&]<size_t... t>(std::index_sequence<t...>) {
+      ((sum[t] += av * bc.template at<t>()), ...);
+    }(std::make_index_sequence<TILE>{});
   }
+  for (int t = 0; t < TILE; ++t) acc[t] = sum[t];
 }
 
 // acc[c*pitch_acc + (0..VB)] += sum_t g[t] * f[c*pitch_f + STEP*t + (0..VB)], t < TILE.
 template <typename T, int TILE, int STEP>
 inline void accumulate_tile(const Simd<T> (&g)[TILE], const T* f, int64_t pitch_f, T* acc,
                             int64_t pitch_acc, int64_t C) {
+  // STEP = -1 reads f - t: the blocks from f - (TILE - 1) up, as shifts of t' = TILE - 1 - t.
+  constexpr int kOrigin = STEP > 0 ? 0 : TILE - 1;
   for (int64_t c = 0; c < C; ++c) {
-    const T* fc = f + c * pitch_f;
-    Simd<T> sum = g[0] * load(fc);
-    for (int t = 1; t < TILE; ++t) sum += g[t] * load(fc + STEP * t);
+    const ShiftedBlocks<T, TILE> fc(f + c * pitch_f - kOrigin);
+    Simd<T> sum = g[0] * fc.template at<kOrigin>();
+    [&]<size_t... t>(std::index_sequence<t...>) {
+      ((sum += g[t + 1] * fc.template at<kOrigin + STEP * int(t + 1)>()), ...);
+    }(std::make_index_sequence<TILE - 1>{});
     T* ac = acc + c * pitch_acc;
     store(ac, load(ac) + sum);
   }
@@ -76,7 +150,36 @@ struct Geometry {
   int64_t B, C, H, W, d, D, Wv, pitch;
   Geometry(const at::Tensor& f, int64_t max_displacement, int64_t block)
       : B(f.size(0)), C(f.size(1)), H(f.size(2)), W(f.size(3)), d(max_displacement),
-        D(2 * max_displacement + 1), Wv(round_up(W, block)), pitch(Wv + 2 * max_displacement) {}
+        D(2 * max_displacement + 1), Wv(round_up(W, block)),
+        pitch(round_up(Wv + 2 * max_displacement, block)) {}
+};
+
+// Padded copies (copy_rows, at column offset `left`) of the rows of a (B, C, H, W) map that
+// a thread is working with: the D rows around an output row, kept in D slots by row index,
+// so consecutive output rows copy one new row each instead of D (each row was copied once
+// per displacement that reads it).
+template <typename T>
+class RowRing {
+ public:
+  RowRing(const T* map, const Geometry& g, int64_t left)
+      : map_(map), g_(g), left_(left), rows_(g.D * g.C * g.pitch), held_(g.D, -1) {}
+  // Row i of batch item b: C rows of g.pitch values.
+  const T* row(int64_t b, int64_t i) {
+    const int64_t slot = i % g_.D, key = b * g_.H + i;
+    T* dst = rows_.data() + slot * g_.C * g_.pitch;
+    if (held_[slot] != key) {
+      copy_rows(dst, map_ + b * g_.C * g_.H * g_.W, g_.C, g_.H, g_.W, i, left_, g_.pitch);
+      held_[slot] = key;
+    }
+    return dst;
+  }
+
+ private:
+  const T* map_;
+  const Geometry& g_;
+  int64_t left_;
+  Scratch<T> rows_;             // zeroed: the padding stays 0
+  std::vector<int64_t> held_;   // which (b * H + i) each slot holds, -1 for none
 };
 
 template <typename T>
@@ -85,25 +188,25 @@ void cost_volume_forward_kernel(const T* f1, const T* f2, T* out, const Geometry
   const int64_t HW = g.H * g.W, D = g.D;
   const T inv_c = T(1) / static_cast<T>(g.C);
   parallel_rows(g.B * g.H, g.C * g.W * D * D, [&](int64_t begin, int64_t end) {
-    std::vector<T> f1row(g.C * g.Wv), f2rows(g.C * g.pitch);  // zeroed: padding stays 0
+    Scratch<T> f1row(g.C * g.Wv);  // zeroed: padding stays 0
+    RowRing<T> f2rows(f2, g, g.d);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / g.H, i = r % g.H;
-      const T* f1b = f1 + b * g.C * HW;
-      const T* f2b = f2 + b * g.C * HW;
-      copy_rows(f1row.data(), f1b, g.C, g.H, g.W, i, 0, g.Wv);
+      // A copy, not reads in place: the planes of f1 lie a multiple of 4 KiB apart, and the
+      // channel loop's reads of one column would all fall into the same L1 cache set.
+      copy_rows(f1row.data(), f1 + b * g.C * HW, g.C, g.H, g.W, i, 0, g.Wv);
       for (int64_t dy = -g.d; dy <= g.d; ++dy) {
         T* out_k0 = out + ((b * D * D + (dy + g.d) * D) * g.H + i) * g.W;  // (k = first dx)
         if (i + dy < 0 || i + dy >= g.H) {
           for (int64_t t = 0; t < D; ++t) std::fill(out_k0 + t * HW, out_k0 + t * HW + g.W, T(0));
           continue;
         }
-        copy_rows(f2rows.data(), f2b, g.C, g.H, g.W, i + dy, g.d, g.pitch);
+        const T* f2row = f2rows.row(b, i + dy);
         for (int64_t jb = 0; jb < g.Wv; jb += VB) {
           const int64_t nv = std::min(VB, g.W - jb);
           for_each_tile(D, [&]<int TILE>(int64_t t0) {
             Simd<T> tile[TILE];
-            correlate_tile<T, TILE>(f1row.data() + jb, g.Wv, f2rows.data() + jb + t0, g.pitch,
-                                    g.C, tile);
+            correlate_tile<T, TILE>(f1row.data() + jb, g.Wv, f2row + jb + t0, g.pitch, g.C, tile);
             for (int t = 0; t < TILE; ++t) {
               T* o = out_k0 + (t0 + t) * HW + jb;
               const Simd<T> scaled = tile[t] * inv_c;
@@ -124,27 +227,28 @@ void cost_volume_grad_f1_kernel(const T* grad, const T* f2, T* grad_f1, const Ge
   const int64_t HW = g.H * g.W, D = g.D;
   const T inv_c = T(1) / static_cast<T>(g.C);
   parallel_rows(g.B * g.H, g.C * g.W * D * D, [&](int64_t begin, int64_t end) {
-    std::vector<T> f2rows(g.C * g.pitch), acc(g.C * g.Wv), grows(D * g.Wv);
+    Scratch<T> acc(g.C * g.Wv);
+    RowRing<T> f2rows(f2, g, g.d);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / g.H, i = r % g.H;
-      std::fill(acc.begin(), acc.end(), T(0));
+      std::fill(acc.data(), acc.data() + g.C * g.Wv, T(0));
       for (int64_t dy = -g.d; dy <= g.d; ++dy) {
         if (i + dy < 0 || i + dy >= g.H) continue;
-        copy_rows(f2rows.data(), f2 + b * g.C * HW, g.C, g.H, g.W, i + dy, g.d, g.pitch);
+        const T* f2row = f2rows.row(b, i + dy);
         // The D rows g[k, i, :] with k = (dy+d)D + t are planes t of a (D, H, W) map.
-        copy_rows(grows.data(), grad + (b * D * D + (dy + g.d) * D) * HW, D, g.H, g.W, i, 0, g.Wv);
+        const T* grow = grad + ((b * D * D + (dy + g.d) * D) * g.H + i) * g.W;
         for (int64_t jb = 0; jb < g.Wv; jb += VB) {
           for_each_tile(D, [&]<int TILE>(int64_t t0) {
             Simd<T> gt[TILE];
-            for (int t = 0; t < TILE; ++t) gt[t] = load(grows.data() + (t0 + t) * g.Wv + jb);
-            accumulate_tile<T, TILE, 1>(gt, f2rows.data() + jb + t0, g.pitch, acc.data() + jb,
+            for (int t = 0; t < TILE; ++t) gt[t] = load_partial(grow + (t0 + t) * HW + jb, g.W - jb);
+            accumulate_tile<T, TILE, 1>(gt, f2row + jb + t0, g.pitch, acc.data() + jb,
                                         g.Wv, g.C);
           });
         }
       }
       for (int64_t c = 0; c < g.C; ++c) {
         T* dst = grad_f1 + ((b * g.C + c) * g.H + i) * g.W;
-        for (int64_t j = 0; j < g.W; ++j) dst[j] = acc[c * g.Wv + j] * inv_c;
+        for (int64_t j = 0; j < g.W; ++j) dst[j] = acc.data()[c * g.Wv + j] * inv_c;
       }
     }
   });
@@ -157,14 +261,15 @@ void cost_volume_grad_f2_kernel(const T* grad, const T* f1, T* grad_f2, const Ge
   const int64_t HW = g.H * g.W, D = g.D, d = g.d;
   const T inv_c = T(1) / static_cast<T>(g.C);
   parallel_rows(g.B * g.H, g.C * g.W * D * D, [&](int64_t begin, int64_t end) {
-    std::vector<T> f1rows(g.C * g.pitch), acc(g.C * g.Wv), grows(D * g.pitch);
+    Scratch<T> acc(g.C * g.Wv), grows(D * g.pitch);
+    RowRing<T> f1rows(f1, g, d);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / g.H, ii = r % g.H;
-      std::fill(acc.begin(), acc.end(), T(0));
+      std::fill(acc.data(), acc.data() + g.C * g.Wv, T(0));
       for (int64_t dy = -d; dy <= d; ++dy) {
         const int64_t i = ii - dy;
         if (i < 0 || i >= g.H) continue;
-        copy_rows(f1rows.data(), f1 + b * g.C * HW, g.C, g.H, g.W, i, d, g.pitch);
+        const T* f1row = f1rows.row(b, i);
         copy_rows(grows.data(), grad + (b * D * D + (dy + d) * D) * HW, D, g.H, g.W, i, d, g.pitch);
         // Output column jj pulls source column j = jj - dx = jj + d - t, i.e.
         // padded column jj + 2d - t: tile t0 starts at jj + 2d - t0, step -1.
@@ -173,14 +278,14 @@ void cost_volume_grad_f2_kernel(const T* grad, const T* f1, T* grad_f2, const Ge
             const int64_t base = jb + 2 * d - t0;
             Simd<T> gt[TILE];
             for (int t = 0; t < TILE; ++t) gt[t] = load(grows.data() + (t0 + t) * g.pitch + base - t);
-            accumulate_tile<T, TILE, -1>(gt, f1rows.data() + base, g.pitch, acc.data() + jb,
+            accumulate_tile<T, TILE, -1>(gt, f1row + base, g.pitch, acc.data() + jb,
                                          g.Wv, g.C);
           });
         }
       }
       for (int64_t c = 0; c < g.C; ++c) {
         T* dst = grad_f2 + ((b * g.C + c) * g.H + ii) * g.W;
-        for (int64_t j = 0; j < g.W; ++j) dst[j] = acc[c * g.Wv + j] * inv_c;
+        for (int64_t j = 0; j < g.W; ++j) dst[j] = acc.data()[c * g.Wv + j] * inv_c;
       }
     }
   });
