@@ -65,19 +65,15 @@ void copy_rows(T* dst, const T* src, int64_t C, int64_t H, int64_t W, int64_t i,
   }
 }
 
-// Elements r .. r + VB - 1 of the blocks lo, hi laid end to end.
-template <int r, typename V, size_t... I>
-inline V shift_down(const V& lo, const V& hi, std::index_sequence<I...>) {
-  return __builtin_shufflevector(lo, hi, (I + r)...);
-}
-
-// The SIMD blocks at p + t for t = 0, 1, ..., TILE - 1, from whole blocks at p, p + VB, ...
-// and in-register shifts: the blocks at p + t for t not a multiple of VB straddle two
-// cache lines, and a load that does costs two (with 9 such loads per channel the cost
-// volume's loops waited on loads rather than on multiplies). p + k VB is read for
-// k <= (TILE - 1) / VB + 1.
+// The SIMD blocks at p + t for t = 0, 1, ..., TILE - 1. With AVX-512 from whole blocks at
+// p, p + VB, ... and in-register shifts (valignd / valignq): a 64-byte block at p + t for
+// t not a multiple of VB straddles two cache lines, and a load that does costs two (with 9
+// such loads per channel the cost volume's loops waited on loads rather than on
+// multiplies); p + k VB is read for k <= (TILE - 1) / VB + 1. Narrower vectors load p + t
+// directly: SSE2 has no such shift, and a 16-byte load crosses a line only one time in four.
 template <typename T, int TILE>
 struct ShiftedBlocks {
+#if defined(__AVX512F__)
   static constexpr int VB = kSimdWidth<T>;
   static constexpr int kBlocks = (TILE - 1) / VB + 2;
   Simd<T> block[kBlocks];
@@ -87,21 +83,19 @@ struct ShiftedBlocks {
   template <int t>
   Simd<T> at() const {
     constexpr int q = t / VB, r = t % VB;
-    if constexpr (r == 0) {
+    if constexpr (r == 0)
       return block[q];
-    } else {
-#if defined(__AVX512F__)
-      // valignd / valignq: an immediate shift, where GCC's general shuffle takes an index
-      // register that it reloads for every use.
-      if constexpr (sizeof(T) == 4)
-        return (Simd<T>)_mm512_alignr_epi32((__m512i)block[q + 1], (__m512i)block[q], r);
-      else
-        return (Simd<T>)_mm512_alignr_epi64((__m512i)block[q + 1], (__m512i)block[q], r);
-#else
-      return shift_down<r>(block[q], block[q + 1], std::make_index_sequence<VB>{});
-#endif
-    }
+    else if constexpr (sizeof(T) == 4)
+      return (Simd<T>)_mm512_alignr_epi32((__m512i)block[q + 1], (__m512i)block[q], r);
+    else
+      return (Simd<T>)_mm512_alignr_epi64((__m512i)block[q + 1], (__m512i)block[q], r);
   }
+#else
+  const T* p;
+  explicit ShiftedBlocks(const T* at) : p(at) {}
+  template <int t>
+  Simd<T> at() const { return load(p + t); }
+#endif
 };
 
 // acc[t] = sum_c a[c*pitch_a + (0..VB)] * b[c*pitch_b + t + (0..VB)], t < TILE.
