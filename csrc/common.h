@@ -16,6 +16,9 @@
 #include <torch/library.h>
 
 #include <cmath>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 #include <cstdint>
 #include <cstring>
 #include <string>
@@ -114,19 +117,36 @@ inline void store(T* p, const Simd<T>& v) {
   std::memcpy(p, &v, sizeof(v));
 }
 
-// First n values of p, zeros after (a block at the end of a row).
+// First n values of p, zeros after (a block at the end of a row). AVX-512 has masked loads
+// (the lanes masked off are not read); elsewhere, and in AddressSanitizer builds (whose checks
+// would take a masked load for a full one), element by element.
 template <typename T>
 inline Simd<T> load_partial(const T* p, int64_t n) {
   if (n >= kSimdWidth<T>) return load(p);
+  if (n <= 0) return Simd<T>{};
+#if defined(__AVX512F__) && !defined(__SANITIZE_ADDRESS__)
+  const auto mask = static_cast<uint16_t>((1u << n) - 1);
+  if constexpr (sizeof(T) == 4) return (Simd<T>)_mm512_maskz_loadu_ps(mask, p);
+  else return (Simd<T>)_mm512_maskz_loadu_pd(static_cast<uint8_t>(mask), p);
+#else
   Simd<T> r = {};
   for (int64_t v = 0; v < n; ++v) r[v] = p[v];
   return r;
+#endif
 }
 
+// The first n lanes of value to p (masked stores as load_partial's loads).
 template <typename T>
 inline void store_partial(T* p, const Simd<T>& value, int64_t n) {
   if (n >= kSimdWidth<T>) return store(p, value);
+  if (n <= 0) return;
+#if defined(__AVX512F__) && !defined(__SANITIZE_ADDRESS__)
+  const auto mask = static_cast<uint16_t>((1u << n) - 1);
+  if constexpr (sizeof(T) == 4) _mm512_mask_storeu_ps(p, mask, (__m512)value);
+  else _mm512_mask_storeu_pd(p, static_cast<uint8_t>(mask), (__m512d)value);
+#else
   for (int64_t v = 0; v < n; ++v) p[v] = value[v];
+#endif
 }
 
 // Rows (b, i) of a (B, *, H, W) problem, split over threads. Chunks of at

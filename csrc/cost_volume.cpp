@@ -203,9 +203,7 @@ void cost_volume_forward_kernel(const T* f1, const T* f2, T* out, const Geometry
             correlate_tile<T, TILE>(f1row.data() + jb, g.Wv, f2row + jb + t0, g.pitch, g.C, tile);
             for (int t = 0; t < TILE; ++t) {
               T* o = out_k0 + (t0 + t) * HW + jb;
-              const Simd<T> scaled = tile[t] * inv_c;
-              if (nv == VB) store(o, scaled);
-              else for (int64_t v = 0; v < nv; ++v) o[v] = scaled[v];
+              store_partial(o, tile[t] * inv_c, nv);
             }
           });
         }
