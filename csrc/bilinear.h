@@ -80,9 +80,9 @@ inline Simd<T> gather_select(const T* plane, const int32_t* index, const int32_t
 // y0 and y1 (RowTaps::pair). A pixel is handled whole, all of its channels at once: its
 // taps are read once, each channel's corners are two 2-lane loads at the same offsets, and
 // the arithmetic is on 4-lane vectors. Against blocks of 16 pixels assembled lane by lane
-// from the same pair loads (AMD EPYC, Zen 4, one thread) the warp's backward of a 3-channel
-// 256 x 832 image took 0.72x the time (its scatter and flow gradient share each pixel's
-// taps and reads), a 3-channel splat 0.8x; the forward and a one-channel splat about the same.
+// from the same pair loads (AMD EPYC, Zen 4, one thread) the warp of a 3-channel image took
+// 0.71-0.76x the time forward+backward (its backward's scatter and flow gradient share each
+// pixel's taps and reads), a 3-channel splat 0.79-0.85x, a one-channel splat 0.90-1.03x.
 template <typename T>
 struct Slots {
   typedef T Pair __attribute__((vector_size(2 * sizeof(T))));
