@@ -594,12 +594,12 @@ inline void flow_sums_row_slots(const RowTaps<T>& taps, const T* a_row, const T*
   const int64_t n = kC ? kC : C;
   for (int64_t j = 0; j < taps.W; ++j) {
     const PixelSlots<T> px(taps, j);
-    typename Slots<T>::Quad sum = {};
+    typename Slots<T>::Quad sum = {}, w = {};
+    if constexpr (kGathered) w = Slots<T>::load4(taps.slot_weight.data() + 4 * j);
     for (int64_t c = 0; c < n; ++c) {
       const auto v = px.corners(sampled + c * HW);
       sum += a_row[c * HW + j] * v;
-      if constexpr (kGathered)
-        gathered[c * HW + j] = Slots<T>::sum(v * Slots<T>::load4(taps.slot_weight.data() + 4 * j));
+      if constexpr (kGathered) gathered[c * HW + j] = Slots<T>::sum(v * w);
     }
     std::memcpy(sums + 4 * j, &sum, sizeof(sum));
   }

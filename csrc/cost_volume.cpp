@@ -20,10 +20,6 @@
 #include <utility>
 #include <vector>
 
-#if defined(__AVX512F__)
-#include <immintrin.h>
-#endif
-
 namespace epc {
 namespace {
 
@@ -36,9 +32,9 @@ int64_t round_up(int64_t n, int64_t m) { return (n + m - 1) / m * m; }
 // SIMD blocks long, every block load is aligned), followed by one spare SIMD block:
 // ShiftedBlocks reads up to a block past the last row's padding.
 template <typename T>
-class Scratch {
+class AlignedBuffer {
  public:
-  explicit Scratch(int64_t n) : storage_(n + kSimdWidth<T> + 64 / sizeof(T)) {
+  explicit AlignedBuffer(int64_t n) : storage_(n + kSimdWidth<T> + 64 / sizeof(T)) {
     const auto address = reinterpret_cast<uintptr_t>(storage_.data());
     data_ = storage_.data() + ((64 - address % 64) % 64) / sizeof(T);
   }
@@ -80,6 +76,10 @@ struct ShiftedBlocks {
   explicit ShiftedBlocks(const T* p) {
     for (int k = 0; k < kBlocks; ++k) block[k] = load(p + k * VB);
   }
+// GCC 12's own header fills the shifts' unused merge operand with _mm512_undefined_*, which it
+// then warns may be uninitialised: a false positive on every build.
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
   template <int t>
   Simd<T> at() const {
     constexpr int q = t / VB, r = t % VB;
@@ -90,6 +90,7 @@ struct ShiftedBlocks {
     else
       return (Simd<T>)_mm512_alignr_epi64((__m512i)block[q + 1], (__m512i)block[q], r);
   }
+#pragma GCC diagnostic pop
 #else
   const T* p;
   explicit ShiftedBlocks(const T* at) : p(at) {}
@@ -172,7 +173,7 @@ class RowRing {
   const T* map_;
   const Geometry& g_;
   int64_t left_;
-  Scratch<T> rows_;             // zeroed: the padding stays 0
+  AlignedBuffer<T> rows_;             // zeroed: the padding stays 0
   std::vector<int64_t> held_;   // which (b * H + i) each slot holds, -1 for none
 };
 
@@ -182,7 +183,7 @@ void cost_volume_forward_kernel(const T* f1, const T* f2, T* out, const Geometry
   const int64_t HW = g.H * g.W, D = g.D;
   const T inv_c = T(1) / static_cast<T>(g.C);
   parallel_rows(g.B * g.H, g.C * g.W * D * D, [&](int64_t begin, int64_t end) {
-    Scratch<T> f1row(g.C * g.Wv);  // zeroed: padding stays 0
+    AlignedBuffer<T> f1row(g.C * g.Wv);  // zeroed: padding stays 0
     RowRing<T> f2rows(f2, g, g.d);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / g.H, i = r % g.H;
@@ -219,7 +220,7 @@ void cost_volume_grad_f1_kernel(const T* grad, const T* f2, T* grad_f1, const Ge
   const int64_t HW = g.H * g.W, D = g.D;
   const T inv_c = T(1) / static_cast<T>(g.C);
   parallel_rows(g.B * g.H, g.C * g.W * D * D, [&](int64_t begin, int64_t end) {
-    Scratch<T> acc(g.C * g.Wv);
+    AlignedBuffer<T> acc(g.C * g.Wv);
     RowRing<T> f2rows(f2, g, g.d);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / g.H, i = r % g.H;
@@ -253,7 +254,7 @@ void cost_volume_grad_f2_kernel(const T* grad, const T* f1, T* grad_f2, const Ge
   const int64_t HW = g.H * g.W, D = g.D, d = g.d;
   const T inv_c = T(1) / static_cast<T>(g.C);
   parallel_rows(g.B * g.H, g.C * g.W * D * D, [&](int64_t begin, int64_t end) {
-    Scratch<T> acc(g.C * g.Wv), grows(D * g.pitch);
+    AlignedBuffer<T> acc(g.C * g.Wv), grows(D * g.pitch);
     RowRing<T> f1rows(f1, g, d);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / g.H, ii = r % g.H;
