@@ -36,6 +36,7 @@ class DataConfig:
     stereo: bool = False
     train_sequences: int = 6           # synthetic: worlds (seeds 0..n-1) for training
     test_sequences: int = 2            # synthetic: held-out worlds (disjoint seeds)
+    validation_sequences: int = 2      # synthetic: worlds that choose the moving-mask threshold (0: none)
     frames_per_sequence: int = 40
     cache_dir: Optional[str] = "~/.cache/epc/synthetic"
     # Own footage (video, frames): [fx, fy, cx, cy] at the stored size, else a horizontal field of view
@@ -74,13 +75,15 @@ class StageConfig:
 
 def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_flow_round: int, rounds: int = 2,
                lr: float = 2e-4, lr_round: float = 2e-5, fc: float = 0.005, ds: float = 1.0,
-               mc: float = 0.25, lr_flow_round: Optional[float] = None) -> list[StageConfig]:
+               mc: float = 0.25, lr_flow_round: Optional[float] = None, lr_flow: Optional[float] = None
+               ) -> list[StageConfig]:
     """The stages of the paper's Algorithm 1 (ds: lambda_ds of the depth stages, mc: lambda_mc of the
-    rounds, lr_flow_round: the learning rate of the rounds' flow stages, default lr_round; the paper's
-    1, 0.25 and 2e-5)."""
+    rounds, lr_flow: stage 2's learning rate, default lr, lr_flow_round: the learning rate of the rounds'
+    flow stages, default lr_round; the paper's 1, 0.25, 2e-4 and 2e-5)."""
     lr_flow_round = lr_round if lr_flow_round is None else lr_flow_round
+    lr_flow = lr if lr_flow is None else lr_flow
     stages = [StageConfig("1_depth_motion", "depth_motion", [1, 0, ds, 0, 0, 0, 0], 0.0, lr, steps_depth),
-              StageConfig("2_flow", "flow", [0, 1, 0, 1, 0, 0, 0], 0.0, lr, steps_flow)]
+              StageConfig("2_flow", "flow", [0, 1, 0, 1, 0, 0, 0], 0.0, lr_flow, steps_flow)]
     for r in range(1, rounds + 1):
         stages.append(StageConfig(f"3a_depth_round{r}", "depth_motion", [1, 0, ds, 0, 0.05, mc, 0], 0.01, lr_round,
                                   steps_depth_round))
@@ -92,10 +95,10 @@ def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_
 def synthetic_schedule(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_flow_round: int
                        ) -> list[StageConfig]:
     """Algorithm 1 with the synthetic presets' measured departures (docs/method.md, section 6): lambda_ds
-    0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 1 (over every pixel:
-    TrainConfig.fc_region "all")."""
+    0.01, stage 2 at lr 2e-3, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with
+    lambda_fc 1 (over TrainConfig.fc_region)."""
     return algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, ds=0.01, mc=0.0, fc=1.0,
-                      lr_flow_round=2e-4)
+                      lr_flow=2e-3, lr_flow_round=2e-4)
 
 
 @dataclass
@@ -117,6 +120,9 @@ class TrainConfig:
     # non-visible too) or "all" (the paper's ablation "EPC++ all region"; the synthetic presets'); see
     # epc.losses.flow_consistency_region.
     fc_region: str = "all"
+    # L_vs(F) and L_s(F) on the finest flow_scales of the 4 scales (null: all four, the paper's; 1, the
+    # synthetic presets', as UFlow: docs/method.md, section 6).
+    flow_scales: Optional[int] = 1
     seed: int = 0
     precision: str = "fp32"
     channels_last: bool = True         # networks and their inputs in channels-last (NHWC) memory format
@@ -125,11 +131,51 @@ class TrainConfig:
     log_every: int = 10
     image_every: int = 200
     eval_batches: Optional[int] = None  # limit held-out evaluation batches (None: all)
-    # Held-out evaluation every curve_every steps inside the flow stages too (besides every stage end), for
-    # the learning curves (eval.json "curve", curves.png, TensorBoard heldout/*); None: stage ends only.
-    # 200: 4 points inside the default run's 2_flow and 2 inside each 500-step round (the cost: README).
+    # Held-out evaluation before the first step and every curve_every steps inside the stages (besides every
+    # stage end), for the learning curves (eval.json "curve", curves.png, TensorBoard heldout/*); None: stage
+    # ends only. 200: 10 points inside the default run's stage 1, 4 inside 2_flow, 2 inside each 500-step
+    # round (the cost: README).
     curve_every: Optional[int] = 200
-    stereo_weights: List[float] = field(default_factory=lambda: [4.0, 10.0, 1.0])  # cvs, cs, left-right
+    # [cvs, cs, left-right]: the paper's 4 and 10, but cs scaled with lambda_ds as the synthetic schedule
+    # scales it (0.01 for the paper's 1): at 10 DepthNet's right disparity is held a thousand times
+    # smoother than its left one (stereo stage 1, seed 0: abs_rel 0.241 at 10, 0.227 at 0.1).
+    stereo_weights: List[float] = field(default_factory=lambda: [4.0, 0.1, 1.0])
+
+
+PAPER_STEREO_WEIGHTS = (4.0, 10.0, 1.0)   # cvs, cs (the paper's), left-right (unstated in the paper)
+
+# The stereo runs' disparity range, the paper's: disp = 0.3 sigmoid (depth beyond 3.3 m). The stereo
+# match of a pixel lies fx * baseline * disp pixels away; with fx = 0.58 W (KITTI's and the synthetic
+# world's) and KITTI's 0.54 m baseline that is 0.047 W at DepthNet's start (sigmoid 0.5) and at most
+# 0.094 W. The mono range 10 sigmoid + 0.01 starts at 1.6 W: every match outside the partner image, no
+# stereo gradient (docs/method.md, section 6).
+STEREO_DISPARITY_RANGE = {"max_disp": 0.3, "min_disp": 0.0}
+
+
+class ConfigError(ValueError):
+    """A configuration that validates but cannot learn on its data (found once the data is read)."""
+
+
+def check_stereo_reach(config: TrainConfig, K: Any, baseline: float, width: int) -> None:
+    """ConfigError where DepthNet's starting disparity (max_disp sigmoid(0) + min_disp) puts the stereo
+    match of a pixel more than half the image away: the stereo terms would then have no gradient."""
+    m = config.model
+    start = 0.5 * m.max_disp + m.min_disp
+    shift = float(K[0][0]) * abs(float(baseline)) * start
+    if shift > 0.5 * width:
+        raise ConfigError(f"model.max_disp = {m.max_disp:g}, model.min_disp = {m.min_disp:g}: DepthNet starts at "
+                          f"disparity {start:.3g} 1/m, a stereo shift of {shift:.0f} px in a {width}-px image, where "
+                          f"the stereo terms have no gradient; use --stereo's range (max_disp "
+                          f"{STEREO_DISPARITY_RANGE['max_disp']:g}, min_disp {STEREO_DISPARITY_RANGE['min_disp']:g})")
+
+
+def with_stereo(config: TrainConfig) -> TrainConfig:
+    """The configuration trained with the stereo partner (``--stereo``): data.stereo on and the stereo
+    disparity range (STEREO_DISPARITY_RANGE); ``--set model.max_disp=...`` after it still wins."""
+    config.data.stereo = True
+    for name, value in STEREO_DISPARITY_RANGE.items():
+        setattr(config.model, name, value)
+    return config
 
 
 def preset(name: str) -> TrainConfig:
@@ -142,16 +188,17 @@ def preset(name: str) -> TrainConfig:
     if name in ("kitti-mono", "kitti-stereo"):
         stereo = name == "kitti-stereo"
         data = DataConfig(source="kitti", height=256, width=832, batch_size=4, stereo=stereo, cache_dir=None)
-        # The paper bounds disparity to (0, 0.3); the synthetic default keeps SfMLearner's 10 sigmoid + 0.01.
-        model = ModelConfig(depth_width=1.0, motion_width=1.0, flow_width=1.0, flow_cost="dot", max_disp=0.3,
-                            min_disp=0.0)
+        # The paper bounds disparity to (0, 0.3) (mono and stereo); the synthetic mono default keeps
+        # SfMLearner's 10 sigmoid + 0.01.
+        model = ModelConfig(depth_width=1.0, motion_width=1.0, flow_width=1.0, flow_cost="dot",
+                            **STEREO_DISPARITY_RANGE)
         stages = algorithm1(145_000 if stereo else 180_000, 100_000, 10_000, 30_000, fc=0.02 if stereo else 0.005)
         if stereo:   # the paper's stereo depth stage: l_ds = 1.0, l_dvs = 2.5
             for s in stages:
                 if s.train == "depth_motion":
                     s.lambdas[0] = 2.5
         return TrainConfig(data=data, model=model, stages=stages, reprojection="inside_mean", fc_region="occluded",
-                           checkpoint_every=2000,
+                           flow_scales=None, stereo_weights=list(PAPER_STEREO_WEIGHTS), checkpoint_every=2000,
                            log_every=50, image_every=1000)
     raise ValueError(f"unknown preset {name!r}: choose from {', '.join(repr(p) for p in PRESETS)}")
 
@@ -376,6 +423,8 @@ def validate(config: TrainConfig) -> TrainConfig:
     if d.source == "synthetic" and (d.train_sequences < 1 or d.test_sequences < 1 or d.frames_per_sequence < 5):
         raise ValueError("config: synthetic data needs train_sequences >= 1, test_sequences >= 1 and "
                          "frames_per_sequence >= 5 (5-frame odometry snippets)")
+    if d.validation_sequences < 0:
+        raise ValueError(f"config: data.validation_sequences must be >= 0, got {d.validation_sequences}")
     for name in ("depth_width", "motion_width", "flow_width", "max_disp"):
         if not _positive(getattr(m, name)):
             raise ValueError(f"config: model.{name} must be a finite number > 0, got {getattr(m, name)}")
@@ -390,6 +439,8 @@ def validate(config: TrainConfig) -> TrainConfig:
     from .losses import FC_REGIONS, REPROJECTIONS
     if config.reprojection not in REPROJECTIONS:
         raise ValueError(f"config: reprojection must be one of {REPROJECTIONS}, got {config.reprojection!r}")
+    if config.flow_scales is not None and not 1 <= config.flow_scales <= 4:
+        raise ValueError(f"config: flow_scales must be null or 1 to 4 (of the flow's 4 scales), got {config.flow_scales}")
     if config.fc_region not in FC_REGIONS:
         raise ValueError(f"config: fc_region must be one of {FC_REGIONS}, got {config.fc_region!r}")
     if config.precision not in PRECISIONS:

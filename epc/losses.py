@@ -252,7 +252,8 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
                    flows_st: Sequence[Sequence[torch.Tensor]] | None,
                    poses_ts: Sequence[torch.Tensor], K: torch.Tensor, weights: LossWeights,
                    alpha_s: float = 0.0, stereo: tuple[torch.Tensor, float | torch.Tensor] | None = None,
-                   reprojection: str = "inside_mean", fc_region: str = "occluded") -> tuple[torch.Tensor, LossTerms]:
+                   reprojection: str = "inside_mean", fc_region: str = "occluded", flow_scales: int | None = None
+                   ) -> tuple[torch.Tensor, LossTerms]:
     """All loss terms of one batch of snippets, and the weighted total (docs/method.md, section 4).
 
     Args:
@@ -272,6 +273,7 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
         reprojection: how L_vs(D) combines the sources where no flow exists (stage 1), see
             :func:`rigid_view_synthesis_without_flow`.
         fc_region: where L_fc applies, see :func:`flow_consistency_region`.
+        flow_scales: L_vs(F) and L_s(F) on the finest this many scales only (None: all, the paper's).
 
     Returns:
         (total, LossTerms). The total is
@@ -312,7 +314,7 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
                                                                      K_l, poses_ts, reprojection)
         else:
             visibilities = [None] * len(sources)   # the target's visibility in each source, once computed
-            if need["fvs"] or need["fs"]:
+            if (need["fvs"] or need["fs"]) and (flow_scales is None or l < flow_scales):
                 fvs, fs, visibilities = flow_photometric_terms(I_t, [p[l] for p in source_pyramids],
                                                                [f[l] for f in flows_ts], [f[l] for f in flows_st],
                                                                need["fvs"], need["fs"])

@@ -63,6 +63,17 @@ def build_datasets(config: cfg.TrainConfig) -> tuple[Dataset, Dataset | None]:
                                    allow_test_drives=d.allow_test_drives, stereo=d.stereo), None
 
 
+def build_validation_set(config: cfg.TrainConfig) -> Dataset | None:
+    """The synthetic validation worlds (data.validation_sequences, apart from the training and held-out
+    ones) on which the moving-mask threshold is chosen; None for other data or none asked for."""
+    d = config.data
+    if d.source != "synthetic" or d.validation_sequences == 0:
+        return None
+    return SyntheticSnippets("validation", d.validation_sequences, frames_per_sequence=d.frames_per_sequence,
+                             height=d.height, width=d.width, stereo=d.stereo,
+                             cache_dir=os.path.expanduser(d.cache_dir) if d.cache_dir else None)
+
+
 def save_checkpoint(path: str, state: Mapping[str, Any]) -> None:
     """Atomic: a kill during the write leaves the previous checkpoint intact."""
     tmp = f"{path}.tmp{os.getpid()}"

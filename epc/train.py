@@ -2,7 +2,7 @@
 OptFlowNet with Algorithm 1 of EPC++, then evaluates them.
 
     python -m epc.train                          # built-in synthetic world, minutes on a CPU
-    python -m epc.train --stereo                 # adds the stereo terms
+    python -m epc.train --stereo                 # adds the stereo terms (and the stereo disparity range)
     python -m epc.train --preset synthetic-long  # the same world, about 4x the steps: under an hour on 2 cores
     python -m epc.train --preset kitti-mono --data-root /data/kitti_raw   # Eigen/Zhou training split
     python -m epc.train --set data.source=video --data-root drive.mp4    # your own footage
@@ -35,7 +35,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="override a field, e.g. data.height=96 or stages.0.steps=50 (repeatable)")
     parser.add_argument("--out", default=None, help="run directory (default runs/<preset>)")
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR at its exact stage and step")
-    parser.add_argument("--stereo", action="store_true", help="train with the stereo partner (stereo terms)")
+    parser.add_argument("--stereo", action="store_true", help="train with the stereo partner (stereo terms; disparity range "
+                        "0.3 sigmoid, the paper's)")
     parser.add_argument("--precision", choices=cfg.PRECISIONS, help="fp32 (default) or bf16 (CPU autocast)")
     parser.add_argument("--data-root", help="data.root: KITTI raw root (kitti presets), a video or folder of videos "
                         "(--set data.source=video), a folder of frames or of frame folders (data.source=frames)")
@@ -57,7 +58,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise ValueError(f"--config {args.config}: no such file")
             config = cfg.load(args.config) if args.config else cfg.preset(args.preset)
             if args.stereo:
-                config.data.stereo = True
+                cfg.with_stereo(config)
             if args.precision:
                 config.precision = args.precision
             if args.data_root:
@@ -74,8 +75,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     out_dir = args.resume or args.out or os.path.join("runs", args.preset)
     try:
         train(config, out_dir, resume=bool(args.resume), progress=not args.no_progress)
-    # Refused before any work: an unusable checkpoint, a missing or unusable data file (each names its file).
-    except (NonFiniteLoss, CheckpointError, DataFileError, FileNotFoundError) as error:
+    # Refused before any work: an unusable checkpoint, a missing or unusable data file (each names its file),
+    # a configuration its data cannot train.
+    except (NonFiniteLoss, CheckpointError, DataFileError, FileNotFoundError, cfg.ConfigError) as error:
         print(f"epc.train: {error}", file=sys.stderr)
         return 2
     return 0

@@ -5,8 +5,8 @@ stages (checkpoints, exact resume, TensorBoard, held-out evaluation at every sta
 evaluation dict; ``python -m epc.train`` is its command line. The run directory receives
 config.json, checkpoint.pt (atomic, epc.runs), TensorBoard events (every loss term, the learning
 rate, pictures of the input, depth, flow, V and S) and, on the synthetic world, eval.json and the
-learning curves: held-out metrics at every stage end and every curve_every steps of the flow
-stages (eval.json "curve", TensorBoard heldout/<task>/<metric>, curves.png).
+learning curves: held-out metrics before the first step, at every stage end and every curve_every
+steps (eval.json "curve", TensorBoard heldout/<task>/<metric>, curves.png).
 """
 import json
 import os
@@ -24,9 +24,10 @@ from . import config as cfg
 from .geometry import pose_vec_to_mat
 from .losses import LossTerms, LossWeights, needed_networks, needs_source_depth, snippet_losses
 from .progress import ProgressBar
-from .protocols.synthetic import PROTOCOL as SYNTHETIC_PROTOCOL, baselines, evaluate_networks, print_results
+from .protocols.synthetic import baselines, evaluate_networks, print_results, protocol as synthetic_protocol
 from .protocols import video as video_protocol
-from .runs import CHECKPOINT, Networks, build_datasets, build_networks, load_checkpoint, save_checkpoint
+from .runs import (CHECKPOINT, Networks, build_datasets, build_networks, build_validation_set, load_checkpoint,
+                   save_checkpoint)
 
 if TYPE_CHECKING:
     from torch.utils.tensorboard import SummaryWriter
@@ -123,7 +124,7 @@ def stage_losses(batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig, 
     sources = batch["sources"]
     return snippet_losses(batch["target"], [sources[:, 0], sources[:, 1]], disp_t, disp_s, flows_ts, flows_st, poses,
                           batch["K"], weights, stage.alpha_s, stereo=stereo, reprojection=config.reprojection,
-                          fc_region=config.fc_region)
+                          fc_region=config.fc_region, flow_scales=config.flow_scales)
 
 
 def forward_losses(nets: Nets, batch: Batch, stage: cfg.StageConfig, config: cfg.TrainConfig
@@ -246,12 +247,14 @@ def log_pictures(writer: "SummaryWriter", nets: Nets, batch: Batch, global_step:
 
 
 def evaluate_held_out(config: cfg.TrainConfig, nets: Nets, test_set: Dataset, writer: "SummaryWriter | None",
-                      global_step: int) -> dict[str, Any]:
-    """A stage end's evaluation on the held-out set: the synthetic protocol's metrics, or on one's own
-    footage the view-synthesis errors (also to TensorBoard, with pictures of a held-out snippet)."""
+                      global_step: int, validation_set: Dataset | None = None) -> dict[str, Any]:
+    """A stage end's evaluation on the held-out set: the synthetic protocol's metrics (with the moving
+    mask's threshold chosen on validation_set where given), or on one's own footage the view-synthesis
+    errors (also to TensorBoard, with pictures of a held-out snippet)."""
     networks = Networks(nets, (config.data.height, config.data.width))
     if config.data.source == "synthetic":
-        return evaluate_networks(networks, test_set, config.data.batch_size, config.eval_batches)
+        return evaluate_networks(networks, test_set, config.data.batch_size, config.eval_batches,
+                                 metric_depth=config.data.stereo, validation=validation_set)
     result = video_protocol.evaluate_photometric(networks, test_set, config.data.batch_size, config.eval_batches)
     if writer is not None:
         for name, value in result["photometric"].items():
@@ -266,7 +269,8 @@ def held_out_results(config: cfg.TrainConfig, results: Mapping[str, Any], train_
     every stage's, the learning curve (synthetic world) and the protocol."""
     final = dict(list(results["stages"].values())[-1])
     if config.data.source == "synthetic":
-        final["baselines"], final["protocol"] = base or baselines(train_set, test_set), dict(SYNTHETIC_PROTOCOL)
+        final["baselines"] = base or baselines(train_set, test_set)
+        final["protocol"] = synthetic_protocol(config.data.stereo)
         final["curve"] = list(results.get("curve", []))
     else:
         final["baselines"] = video_protocol.baselines(test_set, config.data.batch_size, config.eval_batches)
@@ -280,9 +284,9 @@ CURVES_PNG = "curves.png"
 
 def curve_due(stage: cfg.StageConfig, step: int, config: cfg.TrainConfig) -> bool:
     """Whether the step just finished (1-based) of a stage takes a learning-curve point inside the
-    stage: every curve_every steps of the flow stages (the stage end has its own evaluation)."""
+    stage: every curve_every steps (the stage end has its own evaluation)."""
     every = config.curve_every
-    return every is not None and stage.train == "flow" and step % every == 0 and step < stage.steps
+    return every is not None and step % every == 0 and step < stage.steps
 
 
 def stage_ends(config: cfg.TrainConfig) -> list[tuple[int, str]]:
@@ -343,6 +347,10 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
     os.makedirs(out_dir, exist_ok=True)
     nets = build_networks(config)
     train_set, test_set = build_datasets(config)
+    validation_set = build_validation_set(config) if writer_rank else None
+    if config.data.stereo:   # refused before any work where the stereo terms could not teach DepthNet
+        sample = train_set[0]
+        cfg.check_stereo_reach(config, sample["K"], sample["baseline"], sample["target"].shape[-1])
     stage_index, step, results, optimizer_state = 0, 0, {"stages": {}, "curve": []}, None
     if state is not None:
         for name, net in nets.items():
@@ -370,6 +378,8 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
     base = None   # the baselines, computed once at the first stage end that draws them
 
     global_offset = sum(s.steps for s in config.stages[:stage_index])
+    if curves and not results["curve"] and config.curve_every is not None:   # the untrained networks: step 0
+        add_curve_point(results, writer, config.stages[0], 0, evaluate_held_out(config, nets, test_set, None, 0))
     while stage_index < len(config.stages):
         stage = config.stages[stage_index]
         trainable = stage_networks(nets, stage)
@@ -414,7 +424,7 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
         bar.close()
         if test_set is not None and writer_rank:
             results["stages"][stage.name] = evaluate_held_out(config, nets, test_set, writer,
-                                                              global_offset + stage.steps)
+                                                              global_offset + stage.steps, validation_set)
             if config.data.source != "synthetic":   # a long run on one's footage shows each stage's result
                 with open(os.path.join(out_dir, "eval.json"), "w") as f:
                     json.dump(held_out_results(config, results, train_set, test_set), f, indent=2)

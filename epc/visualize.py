@@ -65,6 +65,8 @@ CURVE_PANELS = (
     ("depth abs_rel (lower is better)", (("depth", "abs_rel", "abs_rel"),)),
     ("flow EPE, px (lower is better)", (("flow", "epe_all", "all"), ("flow", "epe_noc", "noc"),
                                         ("flow", "epe_occ", "occ"))),
+    ("flow EPE on the visible moving pixels, px", (("flow", "epe_moving", "flow"),
+                                                   ("rigid_flow", "epe_moving", "rigid flow of depth + pose"))),
     ("odometry 5-frame ATE, m (lower is better)", (("odometry", "ate_mean", "ATE"),)),
     ("segmentation IoU (higher is better)", (("segmentation", "miou", "mIoU"),
                                              ("segmentation", "iou_moving", "IoU moving"))),
@@ -77,7 +79,7 @@ _MARGINS = (64, 16, 30, 34)
 
 
 def plot_curves(curve: Sequence[Mapping[str, Any]], baselines: Mapping[str, Mapping[str, float]] | None,
-                boundaries: Sequence[tuple[int, str]], size: tuple[int, int] = (720, 1280),
+                boundaries: Sequence[tuple[int, str]], size: tuple[int, int] = (960, 1280),
                 panels: Sequence[tuple[str, Sequence[tuple[str, str, str]]]] = CURVE_PANELS) -> np.ndarray:
     """Held-out metrics against the global step, (H, W, 3) uint8 RGB of `size` = (H, W).
 

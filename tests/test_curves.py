@@ -1,5 +1,5 @@
-"""Learning curves: a run evaluates on the held-out worlds at every stage end and every
-curve_every steps of the flow stages, keeps the points in eval.json and TensorBoard, draws
+"""Learning curves: a run evaluates on the held-out worlds before its first step, at every stage
+end and every curve_every steps inside each stage, keeps the points in eval.json and TensorBoard, draws
 curves.png, and a resumed run keeps the points of the checkpoint; the per-class IoUs of the
 synthetic protocol."""
 import json
@@ -18,9 +18,9 @@ from epc.visualize import CURVE_COLOURS, plot_curves
 from test_train import tiny_config
 
 # tiny_config(steps=4): six stages of 4 steps, ending at global steps 4, 8, ..., 24; with
-# curve_every = 2 the flow stages (2_flow, 3b_flow_round1, 3b_flow_round2) add their step 2.
-TINY_CURVE = [("1_depth_motion", 4), ("2_flow", 6), ("2_flow", 8), ("3a_depth_round1", 12), ("3b_flow_round1", 14),
-              ("3b_flow_round1", 16), ("3a_depth_round2", 20), ("3b_flow_round2", 22), ("3b_flow_round2", 24)]
+# curve_every = 2 the untrained networks at step 0, then every stage its step 2 and its end.
+TINY_CURVE = [("1_depth_motion", 0)] + [(name, end + k) for end, name in zip(range(0, 24, 4), (
+    "1_depth_motion", "2_flow", "3a_depth_round1", "3b_flow_round1", "3a_depth_round2", "3b_flow_round2")) for k in (2, 4)]
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def test_curves_png_is_written(tiny_run):
     data = (out / "curves.png").read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    assert image.shape == (720, 1280, 3)
+    assert image.shape == (960, 1280, 3)
     assert (image.min(axis=2) < 200).sum() > 5000   # axes, text and curves on the white page
 
 
@@ -113,27 +113,28 @@ def test_a_resumed_run_keeps_its_curve(monkeypatch, tmp_path):
 
     monkeypatch.setattr(train_module, "evaluate_networks", counting)
     resumed = train(config, str(tmp_path / "stopped"), resume=True, progress=False)["curve"]
-    expected = [("1_depth_motion", 6), ("2_flow", 8), ("2_flow", 10), ("2_flow", 12)]
+    expected = [("1_depth_motion", k) for k in (0, 2, 4, 6)] + [("2_flow", 8), ("2_flow", 10), ("2_flow", 12)]
     assert [(p["stage"], p["step"]) for p in reference] == expected
     assert [(p["stage"], p["step"]) for p in resumed] == expected
-    assert len(evaluated) == 2   # steps 4 and 6 of 2_flow: the first two points came from the checkpoint
+    assert len(evaluated) == 2   # steps 4 and 6 of 2_flow: the earlier points came from the checkpoint
     for a, b in zip(reference, resumed):
         for task in a["metrics"]:
             assert b["metrics"][task] == pytest.approx(a["metrics"][task], rel=1e-5, abs=1e-7)
 
 
-def test_curve_every_is_validated_and_the_default_run_gets_eleven_flow_points():
+def test_curve_every_is_validated_and_the_default_run_gets_its_points():
     with pytest.raises(ValueError, match=re.escape("curve_every must be >= 1, got 0")):
         cfg.validate(cfg.apply_override(cfg.preset("default"), "curve_every=0"))
     assert cfg.validate(cfg.apply_override(cfg.preset("default"), "curve_every=null")).curve_every is None
-    # curve_every 200: 2_flow (1,000 steps) at 200, 400, 600, 800; the 3b rounds (500 steps) at 200
-    # and 400; with the three flow stages' ends, 11 points in the flow stages.
+    # curve_every 200: stage 1 (2,200 steps) at 200, ..., 2,000; 2_flow (1,000 steps) at 200, 400, 600, 800;
+    # the 3b rounds (500 steps) at 200 and 400, the 3a rounds (70 steps) at their ends only: with step 0
+    # and the six stage ends, 25 points.
     c = cfg.preset("default")
     inside = [(s.name, k) for s in c.stages for k in range(1, s.steps + 1) if train_module.curve_due(s, k, c)]
-    assert inside == [("2_flow", 200), ("2_flow", 400), ("2_flow", 600), ("2_flow", 800),
-                      ("3b_flow_round1", 200), ("3b_flow_round1", 400),
-                      ("3b_flow_round2", 200), ("3b_flow_round2", 400)]
-    assert len(inside) + sum(s.train == "flow" for s in c.stages) == 11
+    assert inside == [("1_depth_motion", k) for k in range(200, 2200, 200)] + [
+        ("2_flow", 200), ("2_flow", 400), ("2_flow", 600), ("2_flow", 800),
+        ("3b_flow_round1", 200), ("3b_flow_round1", 400), ("3b_flow_round2", 200), ("3b_flow_round2", 400)]
+    assert 1 + len(inside) + len(c.stages) == 25
     off = cfg.apply_override(cfg.preset("default"), "curve_every=null")
     assert not any(train_module.curve_due(s, k, off) for s in off.stages for k in range(1, s.steps + 1))
 

@@ -283,3 +283,19 @@ def test_depth_view_synthesis_samples_the_source_with_zero_padding():
               for pad in ("zeros", "border")}
     assert abs(float(values["zeros"] - values["border"])) > 5e-5   # the padding is visible at TOL
     torch.testing.assert_close(terms.dvs, values["zeros"], **TOL)
+
+
+# ------------------------------------------------------------------ flow terms on the finest scales
+
+def test_flow_terms_on_the_finest_scales_only():
+    # flow_scales = 2: L_vs(F) and L_s(F) of scales 0 and 1 alone, the same numbers as the full loss
+    # given those two scales.
+    target, sources, _, _, flows_ts, flows_st, poses, K = make_scene()
+    weights = LossWeights(dvs=0, fvs=1, ds=0, fs=1, dc=0, mc=0, fc=0)
+    _, two = snippet_losses(target, sources, None, None, flows_ts, flows_st, poses, K, weights, flow_scales=2)
+    _, want = snippet_losses(target, sources, None, None, [f[:2] for f in flows_ts], [f[:2] for f in flows_st], poses,
+                             K, weights)
+    _, four = snippet_losses(target, sources, None, None, flows_ts, flows_st, poses, K, weights)
+    torch.testing.assert_close(two.fvs, want.fvs, **TOL)
+    torch.testing.assert_close(two.fs, want.fs, **TOL)
+    assert float(four.fs - two.fs) > 1e-3 and float(four.fvs - two.fvs) > 1e-3

@@ -37,7 +37,8 @@ def test_kitti_mono_preset():
     assert _table(c.stages) == _table(cfg.algorithm1(180_000, 100_000, 10_000, 30_000))
     assert (c.data.source, c.data.height, c.data.width, c.data.batch_size, c.data.stereo) == ("kitti", 256, 832, 4, False)
     assert (c.model.depth_width, c.model.motion_width, c.model.flow_width) == (1.0, 1.0, 1.0)
-    assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.stereo_weights == [4.0, 10.0, 1.0]
+    assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.flow_scales is None
+    assert c.stereo_weights == [4.0, 10.0, 1.0]
 
 
 def test_kitti_stereo_preset():
@@ -51,7 +52,8 @@ def test_kitti_stereo_preset():
     assert _table(c.stages) == expected
     assert (c.data.source, c.data.height, c.data.width, c.data.batch_size, c.data.stereo) == ("kitti", 256, 832, 4, True)
     assert (c.model.depth_width, c.model.motion_width, c.model.flow_width) == (1.0, 1.0, 1.0)
-    assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.stereo_weights == [4.0, 10.0, 1.0]
+    assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.flow_scales is None
+    assert c.stereo_weights == [4.0, 10.0, 1.0]
 
 
 def _default_stages(steps):
@@ -59,7 +61,7 @@ def _default_stages(steps):
     # flow stages at lr 2e-4 with lambda_fc 1 over every pixel.
     s1, s2, s3a, s3b = steps
     return [(NAMES[0], KINDS[0], [1, 0, 0.01, 0, 0, 0, 0], 0.0, 2e-4, s1),
-            (NAMES[1], KINDS[1], [0, 1, 0, 1, 0, 0, 0], 0.0, 2e-4, s2),
+            (NAMES[1], KINDS[1], [0, 1, 0, 1, 0, 0, 0], 0.0, 2e-3, s2),
             (NAMES[2], KINDS[2], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, s3a),
             (NAMES[3], KINDS[3], [0, 1, 0, 1, 0, 0, 1.0], 0.01, 2e-4, s3b),
             (NAMES[4], KINDS[4], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, s3a),
@@ -69,8 +71,10 @@ def _default_stages(steps):
 def test_default_preset_as_configured():
     c = cfg.preset("default")
     assert _table(c.stages) == _default_stages((2200, 1000, 70, 500))
-    assert c.reprojection == "min" and c.fc_region == "all"
-    assert c.stereo_weights == [4.0, 10.0, 1.0] and c.data.batch_size == 4
+    assert c.reprojection == "min" and c.fc_region == "all" and c.flow_scales == 1
+    assert c.stereo_weights == [4.0, 0.1, 1.0] and c.data.batch_size == 4
+    stereo = cfg.with_stereo(cfg.preset("default"))
+    assert (stereo.data.stereo, stereo.model.max_disp, stereo.model.min_disp) == (True, 0.3, 0.0)
 
 
 def test_synthetic_long_preset_is_the_default_run_longer():

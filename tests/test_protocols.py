@@ -786,8 +786,10 @@ def _oracle_dataset(n=7, H=8, W=12):
     seq = {"poses": P, "depth": depth, "occ": occ, "flow": flow}
     K = torch.tensor([[10.0, 0, W / 2], [0, 10.0, H / 2], [0, 0, 1.0]])
     img = [torch.full((3, H, W), k / 100) for k in range(n)]
+    moving = torch.zeros(1, H, W)
+    moving[0, 2, :4] = 1.0                               # one car: 3 visible pixels and an occluded one
     items = [{"target": img[i], "sources": torch.stack([img[i - 1], img[i + 1]]), "K": K, "depth_gt": depth[i],
-              "flow_gt": flow[i], "occlusion_gt": occ[i], "moving_gt": torch.zeros(1, H, W),
+              "flow_gt": flow[i], "occlusion_gt": occ[i], "moving_gt": moving,
               "poses": P[i - 1:i + 2], "sequence": torch.tensor(0), "frame": torch.tensor(i)} for i in range(1, n - 1)]
     return _OracleNets(seq), _Data(items, [{"poses": P}])
 
@@ -802,7 +804,7 @@ def test_synthetic_evaluate_networks_protocol():
     assert d["rmse"] == pytest.approx(13 / math.sqrt(95), rel=1e-6)
     assert d["a1"] == pytest.approx(94 / 95, rel=1e-6)
     # Flow: error 1 px on the 8 occluded pixels of 96, pooled over the 5 images.
-    assert r["flow"] == pytest.approx({"epe_all": 1 / 12, "epe_noc": 0.0, "epe_occ": 1.0}, abs=1e-6)
+    assert r["flow"] == pytest.approx({"epe_all": 1 / 12, "epe_noc": 0.0, "epe_occ": 1.0, "epe_moving": 0.0}, abs=1e-6)
     # Odometry: chained T_{i -> i+1}^-1 rebuild the (rotating) trajectory up to scale: ATE 0.
     assert r["odometry"]["ate_mean"] == pytest.approx(0, abs=1e-6)
     # Steps: the halved translations times the depth's scale 2 are the true steps (unscaled: ratios 0.5).
@@ -810,6 +812,21 @@ def test_synthetic_evaluate_networks_protocol():
     assert o["step_error_median"] == pytest.approx(0, abs=1e-5)
     assert (o["step_ratio_p10"], o["step_ratio_p90"]) == (pytest.approx(1, rel=1e-5), pytest.approx(1, rel=1e-5))
     assert set(r["segmentation"]) == {"pixel_acc", "mean_acc", "miou", "fwiou", "iou_static", "iou_moving"}
+    # Unscaled, the depth is half the GT but at pixel (0, 0): abs_rel 0.5 on 94 of 95 pixels; gt / pred is 2
+    # on 470 of the 475 scored pixels of the five images.
+    assert d["abs_rel_unscaled"] == pytest.approx(47 / 95, rel=1e-6) and d["scale_ratio"] == 2.0
+    # The car's visible pixels: the flow is exact there (above); the rigid flow (half depth and half translation:
+    # the true geometry) misses the GT flow (k, -1) by what the projection says, computed here in float64.
+    want = []
+    for i in range(1, 6):
+        P = data.sequences[0]["poses"]
+        T = torch.linalg.inv(P[i + 1]) @ P[i]
+        K = data.items[0]["K"].double()
+        for x in (1, 2, 3):
+            X = (10.0 + i) * torch.linalg.inv(K) @ torch.tensor([x, 2.0, 1.0], dtype=torch.float64)
+            p = K @ (T[:3, :3] @ X + T[:3, 3])
+            want.append(float(torch.linalg.norm(p[:2] / p[2] - torch.tensor([x, 2.0]) - torch.tensor([i, -1.0]))))
+    assert r["rigid_flow"]["epe_moving"] == pytest.approx(sum(want) / len(want), rel=1e-4)
 
 
 def test_synthetic_segmentation_rewards_the_true_depth_flow_and_pose():
@@ -843,10 +860,27 @@ def test_synthetic_segmentation_rewards_the_true_depth_flow_and_pose():
     seg = synthetic_eval.evaluate_networks(_ConstantNets(), data, error_scale=0.0)["segmentation"]
     assert (seg["miou"], seg["iou_moving"]) == (pytest.approx(truth["miou"], abs=1e-12),
                                                 pytest.approx(truth["iou_1"], abs=1e-12))
+    # The threshold chosen on validation worlds (here the same worlds): the grid holds the fixed 0.5 m, so
+    # the chosen one scores at least as well, and scores there what it scored in the choice.
+    calibrated = synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("depth", "pose", "flow"),
+                                                  validation=data)["segmentation_calibrated"]
+    assert calibrated["miou"] >= truth["miou"] - 1e-12 and calibrated["miou"] == calibrated["validation_miou"]
+    assert calibrated["threshold"] in synthetic_eval.THRESHOLD_GRID
     with pytest.raises(ValueError, match=r"error_scale: expected a finite number >= 0, got -0.5"):
         synthetic_eval.evaluate_networks(_ConstantNets(), data, error_scale=-0.5)
     with pytest.raises(ValueError, match="truth: expected some of depth, pose, flow, got speed"):
         synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("speed",))
+
+
+def test_calibrate_threshold_takes_the_best_miou_of_the_grid():
+    motion = np.array([0.1, 0.2, 0.6, 0.9, 1.5])
+    moving = np.array([False, False, True, True, False])
+    # 0.15: static IoU 1/3, moving 2/4; 0.5: 2/3 and 2/3; 1.0: 2/5 and 0.
+    threshold, scores = synthetic_eval.calibrate_threshold(motion, moving, (0.15, 0.5, 1.0))
+    assert threshold == 0.5 and scores["miou"] == pytest.approx(2 / 3) and scores["iou_moving"] == pytest.approx(2 / 3)
+    assert synthetic_eval.segmentation_at(motion, moving, 0.15)["miou"] == pytest.approx((1 / 3 + 1 / 2) / 2)
+    assert synthetic_eval.segmentation_at(motion, moving, 1.0)["miou"] == pytest.approx(0.2)
+    assert 0.5 in [round(t, 12) for t in synthetic_eval.THRESHOLD_GRID]    # the paper's fixed threshold
 
 
 def test_toward_truth_scales_each_inputs_error():

@@ -12,11 +12,11 @@ import numpy as np
 
 from .. import metrics as ev
 from ..data import io
-from ..runs import Networks, build_datasets, load_run
+from ..runs import Networks, build_datasets, build_validation_set, load_run
 from . import checkpoint as ckpt
 from .files import (EvalInputError, depth_file_pairs, files_under, find_file, kitti_flow_files, load_npy,
                     predicted_flow_path, read_flow, read_poses, require)
-from .synthetic import PROTOCOL as SYNTHETIC_PROTOCOL, baselines, evaluate_networks
+from .synthetic import baselines, evaluate_networks, protocol as synthetic_protocol
 
 
 NOT_AVAILABLE = ("not available yet for this task: running a checkpoint on it (available for depth, flow "
@@ -299,13 +299,14 @@ def score_synthetic(args: argparse.Namespace, nets: Networks | None = None) -> d
         raise EvalInputError(f"synthetic: {args.checkpoint} was trained on {config.data.source!r} data")
     train_set, test_set = build_datasets(config)
     result = evaluate_networks(Networks(nets, (config.data.height, config.data.width)), test_set,
-                               config.data.batch_size, truth=args.truth, error_scale=args.error_scale)
+                               config.data.batch_size, truth=args.truth, error_scale=args.error_scale,
+                               metric_depth=config.data.stereo, validation=build_validation_set(config))
     base = baselines(train_set, test_set)
     metrics = {f"{task}.{k}": v for task, values in result.items() for k, v in values.items()}
     metrics.update({f"baseline.{task}.{k}": v for task, values in base.items() for k, v in values.items()})
     return {"task": "synthetic", "benchmark": "held-out synthetic worlds", "metrics": metrics,
             "counts": {"snippets": float(len(test_set)), "sequences": float(len(test_set.sequences))},
-            "protocol": {**SYNTHETIC_PROTOCOL, "segmentation_truth": list(args.truth),
+            "protocol": {**synthetic_protocol(config.data.stereo), "segmentation_truth": list(args.truth),
                          "segmentation_error_scale": args.error_scale}}
 
 

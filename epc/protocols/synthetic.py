@@ -3,14 +3,20 @@ five tasks, with the metrics of :mod:`epc.metrics` (the same code as the real
 benchmarks) and the trivial baselines beside them.
 
 - depth: KITTI protocol without the Garg crop (the synthetic images have no
-  car bonnet): per-image median scaling, 1e-3 < gt < 80 m (the sky is excluded).
+  car bonnet): per-image median scaling, 1e-3 < gt < 80 m (the sky is excluded);
+  beside it the unscaled depth's abs_rel and scale_ratio, the median of gt / pred
+  over every scored pixel (1 for a network that has learned metres: stereo).
 - flow: EPE of F_{t->t+1} over all, non-occluded and occluded pixels (pooled
-  over pixels, as Sintel).
+  over pixels, as Sintel), and over the visible pixels of moving objects
+  (epe_moving), there also for the rigid flow of the learned depth and
+  ego-motion (rigid_flow.epe_moving): a flow that copies the rigid flow has
+  the rigid flow's error on the cars.
 - odometry: 5-frame snippet ATE of the chained frame-to-frame poses.
 - segmentation: ||M_d|| > metrics.SYNTHETIC_MOVING_THRESHOLD (0.5 m) of the HMP
   (depth median-scaled to metres first, so the threshold is in metres per
-  frame) against the moving objects, scores pooled over the pixels that the
-  depth protocol scores (gt < 80 m). The sky is left out: it is rendered at a
+  frame; a stereo run's depth is metric and is taken as it is) against the
+  moving objects, scores pooled over the pixels that the depth protocol scores
+  (gt < 80 m). The sky is left out: it is rendered at a
   finite 1000 m that travels with the camera, so even the true depth, flow and
   pose give it ||M_d|| = the camera's step (about 1 m), and a perfect predictor
   would mark it moving.
@@ -22,20 +28,38 @@ from typing import Any
 import numpy as np
 import torch
 
+import epc_ops
+
 from .. import metrics
 from ..geometry import interpolate_transform, invert_transform
 from ..data.synthetic import SyntheticSnippets
-from ..hmp import parse_motion
+from ..hmp import channel_norm, parse_motion
 from ..runs import Networks
 
 DEPTH_CAP = 80.0
-# What eval.json says of the protocol (epc.train's and `epc.eval synthetic`'s).
-PROTOCOL = {"depth": f"median scaling, {metrics.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m, no crop",
-            "flow": "EPE pooled over pixels (all, non-occluded, occluded)",
+# The thresholds on ||M_d|| (metres per frame) that a calibration chooses from: 41, geometric, 5 cm to 5 m.
+THRESHOLD_GRID = tuple(float(t) for t in np.geomspace(0.05, 5.0, 41))
+
+
+def protocol(metric_depth: bool = False) -> dict[str, Any]:
+    """What eval.json says of the protocol (epc.train's and `epc.eval synthetic`'s); metric_depth: the
+    segmentation and the metric steps take the network's depth in metres as it is (stereo runs)."""
+    depth_in_metres = "the network's metric depth, unscaled" if metric_depth else "depth median-scaled to metres"
+    return {"depth": f"median scaling, {metrics.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m, no crop; abs_rel_unscaled and "
+                     "scale_ratio (median of gt / pred over the scored pixels) without it",
+            "flow": "EPE pooled over pixels (all, non-occluded, occluded; moving: the visible pixels of moving "
+                    "objects, also for the rigid flow of the learned depth and ego-motion)",
             "odometry": "5-frame ATE of chained poses",
-            "segmentation": f"HMP ||M_d|| > {metrics.SYNTHETIC_MOVING_THRESHOLD:g} m (depth median-scaled to metres), "
+            "segmentation": f"HMP ||M_d|| > {metrics.SYNTHETIC_MOVING_THRESHOLD:g} m ({depth_in_metres}), "
                             f"pooled confusion matrix over the pixels with {metrics.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m",
+            "segmentation_depth": "metric" if metric_depth else "median_scaled",
+            "segmentation_calibrated": f"the same mask at the threshold of {len(THRESHOLD_GRID)} (geometric, "
+                                       f"{THRESHOLD_GRID[0]:g}-{THRESHOLD_GRID[-1]:g} m) with the highest mIoU on the "
+                                       "validation worlds (apart from the training and the held-out ones)",
             "moving_threshold": metrics.SYNTHETIC_MOVING_THRESHOLD}
+
+
+PROTOCOL = protocol()
 
 
 def scored_pixels(gt: np.ndarray) -> np.ndarray:
@@ -55,8 +79,27 @@ def moving_mask(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.
     """The protocol's moving mask of one frame, (H, W) bool: the HMP's ||M_d|| > threshold of metric
     inputs: depths (1, 1, H, W) in metres, flows (1, 2, H, W) t->t+1 and t+1->t, K (3, 3) and
     T_next = T_{t->t+1} (1, 4, 4) with its translation in metres."""
+    return dynamic_motion(depth_t, depth_next, flow_ts, flow_st, K, T_next) > threshold
+
+
+def dynamic_motion(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
+                   K: torch.Tensor, T_next: torch.Tensor) -> np.ndarray:
+    """||M_d|| (H, W) of one frame, the statistic moving_mask thresholds (the same inputs)."""
     parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, K[None], T_next, 0.0)
-    return parsed.moving(threshold)[0, 0].numpy() > 0.5
+    return channel_norm(parsed.dynamic_motion)[0, 0].numpy()
+
+
+def segmentation_at(motion: np.ndarray, moving_gt: np.ndarray, threshold: float) -> dict[str, float]:
+    """The protocol's scores of the mask motion > threshold (pooled pixels: 1-D arrays)."""
+    return _segmentation(metrics.ConfusionMatrix(2).add(moving_gt, motion > threshold))
+
+
+def calibrate_threshold(motion: np.ndarray, moving_gt: np.ndarray, grid: Sequence[float] = THRESHOLD_GRID
+                        ) -> tuple[float, dict[str, float]]:
+    """(the threshold of the grid whose mask scores the highest mIoU, its scores) on pooled pixels."""
+    scored = [(segmentation_at(motion, moving_gt, t), t) for t in grid]
+    best, threshold = max(scored, key=lambda st: st[0]["miou"])
+    return threshold, best
 
 
 # The segmentation's inputs that `evaluate_networks(truth=...)` can take from the ground truth.
@@ -92,7 +135,8 @@ def toward_truth(name: str, learned: SegmentationInput, true: SegmentationInput,
 
 def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: int = 4, max_batches: int | None = None,
                       moving_threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD,
-                      truth: Sequence[str] = (), error_scale: float = 1.0) -> dict[str, dict[str, float]]:
+                      truth: Sequence[str] = (), error_scale: float = 1.0, metric_depth: bool = False,
+                      validation: SyntheticSnippets | None = None) -> dict[str, dict[str, float]]:
     """All metrics of the networks (an epc.runs.Networks, which puts them in eval mode) on a
     SyntheticSnippets dataset. Returns the eval.json layout.
 
@@ -100,12 +144,29 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
     instead of the networks (both frames' depth, T_{t->t+1}, both flows), to see which input limits
     the moving mask; the other tasks are scored as always.
     error_scale: the other inputs moved toward the ground truth so that their errors are this times
-    the networks' (toward_truth): how much better the networks must be for the mask to pass."""
-    truth = segmentation_truth(truth)
+    the networks' (toward_truth): how much better the networks must be for the mask to pass.
+    metric_depth: the segmentation and the metric steps take the depth as metres without median
+    scaling (a stereo run's; protocol(metric_depth) says so).
+    validation: worlds apart from the training and the held-out ones on which the threshold of
+    ||M_d|| is chosen (calibrate_threshold), then scored on `dataset` as "segmentation_calibrated"
+    (with its "threshold" and "validation_miou") beside the fixed threshold's "segmentation"."""
+    kwargs = dict(batch_size=batch_size, max_batches=max_batches, moving_threshold=moving_threshold,
+                  truth=segmentation_truth(truth), error_scale=error_scale, metric_depth=metric_depth)
+    result, motion, moving_gt = _evaluate(nets, dataset, **kwargs)
+    if validation is not None:
+        threshold, on_validation = calibrate_threshold(*_evaluate(nets, validation, **kwargs)[1:])
+        result["segmentation_calibrated"] = {**segmentation_at(motion, moving_gt, threshold), "threshold": threshold,
+                                             "validation_miou": on_validation["miou"]}
+    return result
+
+
+def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, error_scale, metric_depth):
+    """(evaluate_networks' dict, ||M_d|| and the moving ground truth over the scored pixels of every frame)."""
     if not (error_scale >= 0 and math.isfinite(error_scale)):
         raise ValueError(f"error_scale: expected a finite number >= 0, got {error_scale}")
-    depth_acc = metrics.MeanAccumulator()
-    flows = _FlowSplits()
+    motions, labels = [], []
+    depth_acc, unscaled_acc, ratios = metrics.MeanAccumulator(), metrics.MeanAccumulator(), []
+    flows, rigid_flows = _FlowSplits(), _FlowSplits()
     confusion = metrics.ConfusionMatrix(2)
     step_poses = {}   # (sequence, frame) -> T_{frame -> frame+1}
     metric_steps = {}  # the same with the translation in metres (the target image's depth scale)
@@ -121,16 +182,21 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
         depth_t, depth_next = depth[:len(items)], depth[len(items):]
         poses = nets.poses(target, sources[:, 0], sources[:, 1]).float()
         flow_ts, flow_st = nets.flows(target, sources[:, 1])
+        rigid = epc_ops.rigid_flow(depth_t, batch["K"], poses[:, 1].float())[0]   # scale-free: depth and pose agree
         for b, item in enumerate(items):
-            gt = item["depth_gt"][0].numpy()
-            depth_acc.add(metrics.eval_depth_kitti(gt, depth_t[b, 0].numpy(), median_scaling=True, cap=DEPTH_CAP,
-                                                    garg_crop=False))
-            flows.add(item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(), flow_ts[b].numpy())
+            gt, pred = item["depth_gt"][0].numpy(), depth_t[b, 0].numpy()
+            depth_acc.add(metrics.eval_depth_kitti(gt, pred, median_scaling=True, cap=DEPTH_CAP, garg_crop=False))
+            unscaled_acc.add(metrics.eval_depth_kitti(gt, pred, median_scaling=False, cap=DEPTH_CAP, garg_crop=False))
+            ratios.append(gt[scored_pixels(gt)] / pred[scored_pixels(gt)])
+            flow_gt, occlusion, moving_gt = (item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(),
+                                             item["moving_gt"][0].numpy() > 0.5)
+            flows.add(flow_gt, occlusion, flow_ts[b].numpy(), moving_gt)
+            rigid_flows.add_region("moving", flow_gt, moving_gt & (occlusion <= 0.5), rigid[b].numpy())
             k, i = int(item["sequence"]), int(item["frame"])
             step_poses[(k, i)] = poses[b, 1].numpy()                       # T_{i -> i+1}
             step_poses.setdefault((k, i - 1), invert_transform(poses[b:b + 1, 0])[0].numpy())  # T_{i-1 -> i}
-            # Moving objects: the HMP's unexplained motion, depths and translation scaled to metres.
-            scale = _median_scale(depth_t[b, 0].numpy(), gt)
+            # Moving objects: the HMP's unexplained motion, depths and translation in metres.
+            scale = 1.0 if metric_depth else _median_scale(pred, gt)
             step = _metric_pose(poses[b:b + 1, 1], scale)                   # T_{i -> i+1}, metres
             metric_steps[(k, i)] = step[0].numpy()
             metric_steps.setdefault((k, i - 1), invert_transform(_metric_pose(poses[b:b + 1, 0], scale))[0].numpy())
@@ -142,14 +208,28 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
                         "pose": torch.from_numpy(_true_step(dataset, k, i)).float()[None],
                         "flow": (item["flow_gt"][None], seq["flow_backward"][i][None])}
                 seg = {t: true[t] if t in truth else toward_truth(t, seg[t], true[t], error_scale) for t in seg}
-            moving = moving_mask(*seg["depth"], *seg["flow"], item["K"], seg["pose"], moving_threshold)
-            confusion.add(item["moving_gt"][0].numpy() > 0.5, moving, scored_pixels(gt))
-    return {
-        "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
+            motion = dynamic_motion(*seg["depth"], *seg["flow"], item["K"], seg["pose"])
+            confusion.add(moving_gt, motion > moving_threshold, scored_pixels(gt))
+            motions.append(motion[scored_pixels(gt)]), labels.append(moving_gt[scored_pixels(gt)])
+    result = {
+        "depth": {**_pick(depth_acc.result(), DEPTH_METRICS), "abs_rel_unscaled": unscaled_acc.result()["abs_rel"],
+                  "scale_ratio": _scale_ratio(ratios)},
         "flow": flows.result(),
+        "rigid_flow": {"epe_moving": rigid_flows.result()["epe_moving"]},
         "odometry": {**_odometry(dataset, step_poses), **_step_errors(dataset, metric_steps)},
         "segmentation": _segmentation(confusion),
     }
+    pooled = (np.concatenate(a) if a else np.zeros(0) for a in (motions, labels))
+    return (result, *pooled)
+
+
+DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+
+
+def _scale_ratio(ratios):
+    """The median of gt / pred over the scored pixels of every image (NaN where none was scored)."""
+    ratios = np.concatenate(ratios) if ratios else np.zeros(0)
+    return float(np.median(ratios)) if ratios.size else math.nan
 
 
 def _segmentation(confusion):
@@ -212,18 +292,24 @@ def _pooled_ate(dataset, trajectories):
 
 
 class _FlowSplits:
-    """EPE pooled over the pixels of all images, for all / non-occluded / occluded pixels."""
+    """EPE pooled over the pixels of all images, for all / non-occluded / occluded pixels and, where
+    the moving objects are given, their visible pixels ("moving")."""
 
     def __init__(self):
-        self.sums = {k: [0.0, 0.0] for k in ("all", "noc", "occ")}
+        self.sums = {k: [0.0, 0.0] for k in ("all", "noc", "occ", "moving")}
 
-    def add(self, gt, occlusion, pred):
+    def add(self, gt, occlusion, pred, moving=None):
         occluded = occlusion > 0.5
         for name, valid in (("all", np.ones_like(occluded)), ("noc", ~occluded), ("occ", occluded)):
-            if valid.any():
-                r = metrics.flow_errors(gt, valid, pred)
-                self.sums[name][0] += r["epe"] * r["n"]
-                self.sums[name][1] += r["n"]
+            self.add_region(name, gt, valid, pred)
+        if moving is not None:
+            self.add_region("moving", gt, moving & ~occluded, pred)
+
+    def add_region(self, name, gt, valid, pred):
+        if valid.any():
+            r = metrics.flow_errors(gt, valid, pred)
+            self.sums[name][0] += r["epe"] * r["n"]
+            self.sums[name][1] += r["n"]
 
     def result(self):
         return {f"epe_{k}": (s / c if c else float("nan")) for k, (s, c) in self.sums.items()}
@@ -233,20 +319,23 @@ def baselines(train_dataset: SyntheticSnippets, test_dataset: SyntheticSnippets)
     """Constant depth (the training median), zero flow, identity pose, all-static mask."""
     train_depth = torch.cat([s["depth"].flatten() for s in train_dataset.sequences])
     median = float(train_depth[(train_depth > metrics.MIN_DEPTH) & (train_depth < DEPTH_CAP)].median())
-    depth_acc = metrics.MeanAccumulator()
+    depth_acc, ratios = metrics.MeanAccumulator(), []
     flows = _FlowSplits()
     confusion = metrics.ConfusionMatrix(2)
     for n in range(len(test_dataset)):
         item = test_dataset[n]
-        gt = item["depth_gt"][0].numpy()
+        gt, moving_gt = item["depth_gt"][0].numpy(), item["moving_gt"][0].numpy() > 0.5
         # No median scaling: the constant is already in metres.
         depth_acc.add(metrics.eval_depth_kitti(gt, np.full_like(gt, median), median_scaling=False, cap=DEPTH_CAP,
                                                 garg_crop=False))
-        flows.add(item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(), np.zeros_like(item["flow_gt"].numpy()))
-        confusion.add(item["moving_gt"][0].numpy() > 0.5, np.zeros_like(gt, dtype=bool), scored_pixels(gt))
+        ratios.append(gt[scored_pixels(gt)] / median)
+        flows.add(item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(), np.zeros_like(item["flow_gt"].numpy()),
+                  moving_gt)
+        confusion.add(moving_gt, np.zeros_like(gt, dtype=bool), scored_pixels(gt))
     identity = [np.repeat(np.eye(4)[None], seq["poses"].shape[0], 0) for seq in test_dataset.sequences]
+    depth = _pick(depth_acc.result(), DEPTH_METRICS)
     return {
-        "depth": _pick(depth_acc.result(), ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")),
+        "depth": {**depth, "abs_rel_unscaled": depth["abs_rel"], "scale_ratio": _scale_ratio(ratios)},
         "flow": flows.result(),
         "odometry": {**_pooled_ate(test_dataset, identity),
                      **_step_errors(test_dataset, {(k, i): np.eye(4) for k, seq in enumerate(test_dataset.sequences)
@@ -260,22 +349,27 @@ def print_results(result: dict[str, Any]) -> None:
     evaluation (the eval.json layout of epc.train)."""
     rows = [("depth", "abs_rel"), ("depth", "sq_rel"), ("depth", "rmse"), ("depth", "rmse_log"), ("depth", "a1"),
             ("depth", "a2"), ("depth", "a3"), ("flow", "epe_all"), ("flow", "epe_noc"), ("flow", "epe_occ"),
+            ("flow", "epe_moving"), ("rigid_flow", "epe_moving"),
             ("odometry", "ate_mean"), ("odometry", "ate_std"), ("odometry", "step_error_median"),
             ("odometry", "step_ratio_p10"), ("odometry", "step_ratio_p90"), ("segmentation", "pixel_acc"),
             ("segmentation", "mean_acc"), ("segmentation", "miou"), ("segmentation", "fwiou"),
-            ("segmentation", "iou_static"), ("segmentation", "iou_moving")]
+            ("segmentation", "iou_static"), ("segmentation", "iou_moving"), ("segmentation_calibrated", "miou"),
+            ("segmentation_calibrated", "iou_moving"), ("segmentation_calibrated", "threshold")]
+    if result.get("protocol", {}).get("segmentation_depth") == "metric":   # a stereo run: has it learned metres?
+        rows[1:1] = [("depth", "abs_rel_unscaled"), ("depth", "scale_ratio")]
     stages = list(result["stages"])
     shown = [s for s in stages if s.startswith("2_") or s.startswith("3b_")]
-    header = f"{'task':<13}{'metric':<18}{'EPC++':>9}{'baseline':>10}" + "".join(f"{s[:14]:>16}" for s in shown)
+    header = f"{'task':<24}{'metric':<18}{'EPC++':>9}{'baseline':>10}" + "".join(f"{s[:14]:>16}" for s in shown)
     print("\nHeld-out synthetic evaluation (baselines: train-median depth, zero flow, identity pose, all static)")
     print(header)
     print("-" * len(header))
     for task, metric in rows:
         cells = "".join(f"{_cell(result['stages'][s], task, metric):>16.4f}" for s in shown)
-        print(f"{task:<13}{metric:<18}{_cell(result, task, metric):>9.4f}"
+        print(f"{task:<24}{metric:<18}{_cell(result, task, metric):>9.4f}"
               f"{_cell(result['baselines'], task, metric):>10.4f}{cells}")
 
 
 def _cell(result, task, metric):
-    # NaN where an evaluation kept in an older checkpoint lacks a metric (the per-class IoUs).
-    return result[task].get(metric, math.nan)
+    # NaN where an evaluation lacks a metric (an older checkpoint's; the baselines have no rigid flow and no
+    # calibrated mask; a curve point inside a stage is not calibrated).
+    return result.get(task, {}).get(metric, math.nan)

@@ -3,7 +3,10 @@ import torch
 
 from .render import render_sequence
 
-TRAIN_SEED_BASE, TEST_SEED_BASE = 0, 1_000_000   # disjoint worlds for training and testing
+# Disjoint worlds for training, testing (held out) and validation (choosing hyper-parameters such as the
+# moving-mask threshold).
+SEED_BASES = {"train": 0, "test": 1_000_000, "validation": 2_000_000}
+TRAIN_SEED_BASE, TEST_SEED_BASE = SEED_BASES["train"], SEED_BASES["test"]
 
 
 class SyntheticSnippets(torch.utils.data.Dataset):
@@ -14,16 +17,16 @@ class SyntheticSnippets(torch.utils.data.Dataset):
     the ground truth: ``depth_gt`` (1,H,W), ``flow_gt`` (2,H,W) target -> next frame,
     ``occlusion_gt`` (1,H,W) of that flow, ``moving_gt`` (1,H,W), ``poses`` (3,4,4)
     camera-to-world of the three frames, ``sequence`` and ``frame`` indices.
-    Train and test worlds come from disjoint seeds.
+    Train, test and validation worlds come from disjoint seeds.
     """
 
     def __init__(self, split: str = "train", num_sequences: int = 4, frames_per_sequence: int = 20, height: int = 128,
                  width: int = 416, stereo: bool = False, cache_dir: str | None = None, **options) -> None:
-        if split not in ("train", "test"):
-            raise ValueError(f"SyntheticSnippets: split must be 'train' or 'test', got {split!r}")
+        if split not in SEED_BASES:
+            raise ValueError(f"SyntheticSnippets: split must be one of {', '.join(map(repr, SEED_BASES))}, got {split!r}")
         if frames_per_sequence < 3:
             raise ValueError(f"SyntheticSnippets: frames_per_sequence must be >= 3, got {frames_per_sequence}")
-        base = TRAIN_SEED_BASE if split == "train" else TEST_SEED_BASE
+        base = SEED_BASES[split]
         self.stereo = stereo
         self.sequences = [render_sequence(base + k, frames_per_sequence, height, width, cache_dir=cache_dir,
                                           stereo=stereo, **options) for k in range(num_sequences)]
