@@ -95,10 +95,9 @@ def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_
 def synthetic_schedule(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_flow_round: int
                        ) -> list[StageConfig]:
     """Algorithm 1 with the synthetic presets' measured departures (docs/method.md, section 6): lambda_ds
-    0.01, stage 2 at lr 2e-3, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with
-    lambda_fc 1 (over TrainConfig.fc_region)."""
+    0.01, every flow stage at lr 2e-3, lambda_mc 0 in the rounds, lambda_fc 1 (over TrainConfig.fc_region)."""
     return algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, ds=0.01, mc=0.0, fc=1.0,
-                      lr_flow=2e-3, lr_flow_round=2e-4)
+                      lr_flow=2e-3, lr_flow_round=2e-3)
 
 
 @dataclass
@@ -106,23 +105,26 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with measured departures:
-    # lambda_ds 0.01, lambda_mc 0 in the rounds, the rounds' flow stages at lr 2e-4 with lambda_fc 1 over all pixels
-    # (docs/method.md, section 6; numbers in docs/results.md).
-    # 500 steps in each round's flow stage: at 200 the rounds' L_fc lesson took hold in one run and not
-    # in another differing only in rounding (docs/results.md, "The default run").
+    # lambda_ds 0.01, the flow stages at lr 2e-3, lambda_mc 0 in the rounds, lambda_fc 1 (docs/method.md,
+    # section 6; numbers in docs/results.md).
     stages: List[StageConfig] = field(default_factory=lambda: synthetic_schedule(2200, 1000, 70, 500))
     # L_vs(D) where no flow exists (stage 1): "min" = per-pixel minimum over the sources (monodepth2),
     # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see
     # epc.losses.rigid_view_synthesis_without_flow.
     reprojection: str = "min"
-    # Where L_fc teaches OptFlowNet the rigid flow: "occluded" (1 - V, the paper's formula),
-    # "occluded_or_out_of_view" (also where the rigid match leaves the source, which the paper counts as
-    # non-visible too) or "all" (the paper's ablation "EPC++ all region"; the synthetic presets'); see
-    # epc.losses.flow_consistency_region.
-    fc_region: str = "all"
+    # Where L_fc teaches OptFlowNet the rigid flow: "occluded" (1 - V, the paper's formula), leaving the
+    # visible pixels, moving cars included, to the photometric terms; "occluded_or_out_of_view" (also where
+    # the rigid match leaves the source, which the paper counts as non-visible too) or "all" (the paper's
+    # ablation "EPC++ all region"); see epc.losses.flow_consistency_region.
+    fc_region: str = "occluded"
     # L_vs(F) and L_s(F) on the finest flow_scales of the 4 scales (null: all four, the paper's; 1, the
     # synthetic presets', as UFlow: docs/method.md, section 6).
     flow_scales: Optional[int] = 1
+    # What the held-out moving mask thresholds once its threshold is chosen on the validation worlds
+    # (eval.json "segmentation_calibrated"; epc.protocols.synthetic.SEGMENTATION_STATISTICS): "motion" =
+    # ||M_d|| (the paper's), "motion_over_depth", "flow_residual". The fixed-threshold "segmentation" is
+    # the paper's ||M_d|| > 0.5 m always.
+    segmentation_statistic: str = "motion"
     seed: int = 0
     precision: str = "fp32"
     channels_last: bool = True         # networks and their inputs in channels-last (NHWC) memory format
@@ -440,7 +442,12 @@ def validate(config: TrainConfig) -> TrainConfig:
     if config.reprojection not in REPROJECTIONS:
         raise ValueError(f"config: reprojection must be one of {REPROJECTIONS}, got {config.reprojection!r}")
     if config.flow_scales is not None and not 1 <= config.flow_scales <= 4:
-        raise ValueError(f"config: flow_scales must be null or 1 to 4 (of the flow's 4 scales), got {config.flow_scales}")
+        raise ValueError(f"config: flow_scales must be null or 1 to 4 (of the flow's 4 scales), "
+                         f"got {config.flow_scales}")
+    from .protocols.synthetic import SEGMENTATION_STATISTICS
+    if config.segmentation_statistic not in SEGMENTATION_STATISTICS:
+        raise ValueError(f"config: segmentation_statistic must be one of {tuple(SEGMENTATION_STATISTICS)}, "
+                         f"got {config.segmentation_statistic!r}")
     if config.fc_region not in FC_REGIONS:
         raise ValueError(f"config: fc_region must be one of {FC_REGIONS}, got {config.fc_region!r}")
     if config.precision not in PRECISIONS:

@@ -35,8 +35,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="override a field, e.g. data.height=96 or stages.0.steps=50 (repeatable)")
     parser.add_argument("--out", default=None, help="run directory (default runs/<preset>)")
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR at its exact stage and step")
-    parser.add_argument("--stereo", action="store_true", help="train with the stereo partner (stereo terms; disparity range "
-                        "0.3 sigmoid, the paper's)")
+    parser.add_argument("--stereo", action="store_true",
+                        help="train with the stereo partner (stereo terms; disparity range 0.3 sigmoid, the paper's)")
     parser.add_argument("--precision", choices=cfg.PRECISIONS, help="fp32 (default) or bf16 (CPU autocast)")
     parser.add_argument("--data-root", help="data.root: KITTI raw root (kitti presets), a video or folder of videos "
                         "(--set data.source=video), a folder of frames or of frame folders (data.source=frames)")

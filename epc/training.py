@@ -254,7 +254,8 @@ def evaluate_held_out(config: cfg.TrainConfig, nets: Nets, test_set: Dataset, wr
     networks = Networks(nets, (config.data.height, config.data.width))
     if config.data.source == "synthetic":
         return evaluate_networks(networks, test_set, config.data.batch_size, config.eval_batches,
-                                 metric_depth=config.data.stereo, validation=validation_set)
+                                 metric_depth=config.data.stereo, validation=validation_set,
+                                 statistic=config.segmentation_statistic)
     result = video_protocol.evaluate_photometric(networks, test_set, config.data.batch_size, config.eval_batches)
     if writer is not None:
         for name, value in result["photometric"].items():
@@ -270,7 +271,7 @@ def held_out_results(config: cfg.TrainConfig, results: Mapping[str, Any], train_
     final = dict(list(results["stages"].values())[-1])
     if config.data.source == "synthetic":
         final["baselines"] = base or baselines(train_set, test_set)
-        final["protocol"] = synthetic_protocol(config.data.stereo)
+        final["protocol"] = synthetic_protocol(config.data.stereo, config.segmentation_statistic)
         final["curve"] = list(results.get("curve", []))
     else:
         final["baselines"] = video_protocol.baselines(test_set, config.data.batch_size, config.eval_batches)

@@ -19,8 +19,8 @@ from test_train import tiny_config
 
 # tiny_config(steps=4): six stages of 4 steps, ending at global steps 4, 8, ..., 24; with
 # curve_every = 2 the untrained networks at step 0, then every stage its step 2 and its end.
-TINY_CURVE = [("1_depth_motion", 0)] + [(name, end + k) for end, name in zip(range(0, 24, 4), (
-    "1_depth_motion", "2_flow", "3a_depth_round1", "3b_flow_round1", "3a_depth_round2", "3b_flow_round2")) for k in (2, 4)]
+STAGE_NAMES = ("1_depth_motion", "2_flow", "3a_depth_round1", "3b_flow_round1", "3a_depth_round2", "3b_flow_round2")
+TINY_CURVE = [("1_depth_motion", 0)] + [(name, end + k) for end, name in zip(range(0, 24, 4), STAGE_NAMES) for k in (2, 4)]
 
 
 @pytest.fixture(scope="module")

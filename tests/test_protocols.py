@@ -860,12 +860,14 @@ def test_synthetic_segmentation_rewards_the_true_depth_flow_and_pose():
     seg = synthetic_eval.evaluate_networks(_ConstantNets(), data, error_scale=0.0)["segmentation"]
     assert (seg["miou"], seg["iou_moving"]) == (pytest.approx(truth["miou"], abs=1e-12),
                                                 pytest.approx(truth["iou_1"], abs=1e-12))
-    # The threshold chosen on validation worlds (here the same worlds): the grid holds the fixed 0.5 m, so
-    # the chosen one scores at least as well, and scores there what it scored in the choice.
-    calibrated = synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("depth", "pose", "flow"),
-                                                  validation=data)["segmentation_calibrated"]
-    assert calibrated["miou"] >= truth["miou"] - 1e-12 and calibrated["miou"] == calibrated["validation_miou"]
-    assert calibrated["threshold"] in synthetic_eval.THRESHOLD_GRID
+    # The threshold chosen on validation worlds (here the same worlds) scores there what it scored in the
+    # choice, about as well as the fixed 0.5 m or better, for each statistic.
+    for statistic in synthetic_eval.SEGMENTATION_STATISTICS:
+        calibrated = synthetic_eval.evaluate_networks(_ConstantNets(), data, truth=("depth", "pose", "flow"),
+                                                      validation=data, statistic=statistic)["segmentation_calibrated"]
+        assert calibrated["miou"] == calibrated["validation_miou"] and calibrated["miou"] > truth["miou"] - 0.02
+    with pytest.raises(ValueError, match="statistic: expected one of motion, motion_over_depth, flow_residual"):
+        synthetic_eval.evaluate_networks(_ConstantNets(), data, statistic="speed")
     with pytest.raises(ValueError, match=r"error_scale: expected a finite number >= 0, got -0.5"):
         synthetic_eval.evaluate_networks(_ConstantNets(), data, error_scale=-0.5)
     with pytest.raises(ValueError, match="truth: expected some of depth, pose, flow, got speed"):
@@ -880,7 +882,8 @@ def test_calibrate_threshold_takes_the_best_miou_of_the_grid():
     assert threshold == 0.5 and scores["miou"] == pytest.approx(2 / 3) and scores["iou_moving"] == pytest.approx(2 / 3)
     assert synthetic_eval.segmentation_at(motion, moving, 0.15)["miou"] == pytest.approx((1 / 3 + 1 / 2) / 2)
     assert synthetic_eval.segmentation_at(motion, moving, 1.0)["miou"] == pytest.approx(0.2)
-    assert 0.5 in [round(t, 12) for t in synthetic_eval.THRESHOLD_GRID]    # the paper's fixed threshold
+    # By default the candidates are the statistic's quantiles 0.5 to 0.999.
+    assert synthetic_eval.candidate_thresholds(motion, 3).tolist() == pytest.approx([0.6, 0.8994, 1.4976])
 
 
 def test_toward_truth_scales_each_inputs_error():

@@ -300,13 +300,15 @@ def score_synthetic(args: argparse.Namespace, nets: Networks | None = None) -> d
     train_set, test_set = build_datasets(config)
     result = evaluate_networks(Networks(nets, (config.data.height, config.data.width)), test_set,
                                config.data.batch_size, truth=args.truth, error_scale=args.error_scale,
-                               metric_depth=config.data.stereo, validation=build_validation_set(config))
+                               metric_depth=config.data.stereo, validation=build_validation_set(config),
+                               statistic=config.segmentation_statistic)
     base = baselines(train_set, test_set)
     metrics = {f"{task}.{k}": v for task, values in result.items() for k, v in values.items()}
     metrics.update({f"baseline.{task}.{k}": v for task, values in base.items() for k, v in values.items()})
     return {"task": "synthetic", "benchmark": "held-out synthetic worlds", "metrics": metrics,
             "counts": {"snippets": float(len(test_set)), "sequences": float(len(test_set.sequences))},
-            "protocol": {**synthetic_protocol(config.data.stereo), "segmentation_truth": list(args.truth),
+            "protocol": {**synthetic_protocol(config.data.stereo, config.segmentation_statistic),
+                         "segmentation_truth": list(args.truth),
                          "segmentation_error_scale": args.error_scale}}
 
 

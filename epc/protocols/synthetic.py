@@ -37,13 +37,12 @@ from ..hmp import channel_norm, parse_motion
 from ..runs import Networks
 
 DEPTH_CAP = 80.0
-# The thresholds on ||M_d|| (metres per frame) that a calibration chooses from: 41, geometric, 5 cm to 5 m.
-THRESHOLD_GRID = tuple(float(t) for t in np.geomspace(0.05, 5.0, 41))
 
 
-def protocol(metric_depth: bool = False) -> dict[str, Any]:
+def protocol(metric_depth: bool = False, statistic: str = "motion") -> dict[str, Any]:
     """What eval.json says of the protocol (epc.train's and `epc.eval synthetic`'s); metric_depth: the
-    segmentation and the metric steps take the network's depth in metres as it is (stereo runs)."""
+    segmentation and the metric steps take the network's depth in metres as it is (stereo runs);
+    statistic: what the calibrated mask thresholds (SEGMENTATION_STATISTICS)."""
     depth_in_metres = "the network's metric depth, unscaled" if metric_depth else "depth median-scaled to metres"
     return {"depth": f"median scaling, {metrics.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m, no crop; abs_rel_unscaled and "
                      "scale_ratio (median of gt / pred over the scored pixels) without it",
@@ -53,13 +52,11 @@ def protocol(metric_depth: bool = False) -> dict[str, Any]:
             "segmentation": f"HMP ||M_d|| > {metrics.SYNTHETIC_MOVING_THRESHOLD:g} m ({depth_in_metres}), "
                             f"pooled confusion matrix over the pixels with {metrics.MIN_DEPTH:g} < gt < {DEPTH_CAP:g} m",
             "segmentation_depth": "metric" if metric_depth else "median_scaled",
-            "segmentation_calibrated": f"the same mask at the threshold of {len(THRESHOLD_GRID)} (geometric, "
-                                       f"{THRESHOLD_GRID[0]:g}-{THRESHOLD_GRID[-1]:g} m) with the highest mIoU on the "
-                                       "validation worlds (apart from the training and the held-out ones)",
+            "segmentation_calibrated": f"HMP {SEGMENTATION_STATISTICS[statistic]} > the threshold with the highest "
+                                       "mIoU on the validation worlds (apart from the training and the held-out "
+                                       "ones; 100 candidates, the statistic's quantiles 0.5-0.999 there)",
             "moving_threshold": metrics.SYNTHETIC_MOVING_THRESHOLD}
 
-
-PROTOCOL = protocol()
 
 
 def scored_pixels(gt: np.ndarray) -> np.ndarray:
@@ -85,8 +82,34 @@ def moving_mask(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.
 def dynamic_motion(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
                    K: torch.Tensor, T_next: torch.Tensor) -> np.ndarray:
     """||M_d|| (H, W) of one frame, the statistic moving_mask thresholds (the same inputs)."""
+    return motion_statistics(depth_t, depth_next, flow_ts, flow_st, K, T_next)["motion"]
+
+
+# What a calibrated moving mask may threshold, per pixel (evaluate_networks(statistic=...)).
+SEGMENTATION_STATISTICS = {
+    "motion": "||M_d||, metres per frame (the paper's)",
+    "motion_over_depth": "||M_d|| / D_t (scale-free)",
+    "flow_residual": "|F - rigid flow| / max(|rigid flow|, 1 px) (2D, relative)",
+}
+
+
+def motion_statistics(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
+                      K: torch.Tensor, T_next: torch.Tensor) -> dict[str, np.ndarray]:
+    """Every statistic of SEGMENTATION_STATISTICS (H, W) of one frame (moving_mask's inputs)."""
     parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, K[None], T_next, 0.0)
-    return channel_norm(parsed.dynamic_motion)[0, 0].numpy()
+    motion = channel_norm(parsed.dynamic_motion)[0, 0]
+    residual = channel_norm(flow_ts - parsed.rigid_flow) / channel_norm(parsed.rigid_flow).clamp_min(1.0)
+    return {"motion": motion.numpy(), "motion_over_depth": (motion / depth_t[0, 0]).numpy(),
+            "flow_residual": (parsed.visibility * residual)[0, 0].numpy()}
+
+
+PROTOCOL = protocol()
+
+
+def candidate_thresholds(values: np.ndarray, count: int = 100) -> np.ndarray:
+    """The thresholds a calibration tries: quantiles 0.5 to 0.999 of the statistic's values (a mask that
+    marks half the pixels or more cannot have the best mIoU where few pixels move)."""
+    return np.unique(np.quantile(values, np.linspace(0.5, 0.999, count))) if values.size else np.zeros(1)
 
 
 def segmentation_at(motion: np.ndarray, moving_gt: np.ndarray, threshold: float) -> dict[str, float]:
@@ -94,10 +117,12 @@ def segmentation_at(motion: np.ndarray, moving_gt: np.ndarray, threshold: float)
     return _segmentation(metrics.ConfusionMatrix(2).add(moving_gt, motion > threshold))
 
 
-def calibrate_threshold(motion: np.ndarray, moving_gt: np.ndarray, grid: Sequence[float] = THRESHOLD_GRID
+def calibrate_threshold(motion: np.ndarray, moving_gt: np.ndarray, grid: Sequence[float] | None = None
                         ) -> tuple[float, dict[str, float]]:
-    """(the threshold of the grid whose mask scores the highest mIoU, its scores) on pooled pixels."""
-    scored = [(segmentation_at(motion, moving_gt, t), t) for t in grid]
+    """(the threshold of the grid (default candidate_thresholds) whose mask scores the highest mIoU, its
+    scores) on pooled pixels."""
+    grid = candidate_thresholds(motion) if grid is None else grid
+    scored = [(segmentation_at(motion, moving_gt, float(t)), float(t)) for t in grid]
     best, threshold = max(scored, key=lambda st: st[0]["miou"])
     return threshold, best
 
@@ -136,7 +161,8 @@ def toward_truth(name: str, learned: SegmentationInput, true: SegmentationInput,
 def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: int = 4, max_batches: int | None = None,
                       moving_threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD,
                       truth: Sequence[str] = (), error_scale: float = 1.0, metric_depth: bool = False,
-                      validation: SyntheticSnippets | None = None) -> dict[str, dict[str, float]]:
+                      validation: SyntheticSnippets | None = None, statistic: str = "motion"
+                      ) -> dict[str, dict[str, float]]:
     """All metrics of the networks (an epc.runs.Networks, which puts them in eval mode) on a
     SyntheticSnippets dataset. Returns the eval.json layout.
 
@@ -148,23 +174,28 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
     metric_depth: the segmentation and the metric steps take the depth as metres without median
     scaling (a stereo run's; protocol(metric_depth) says so).
     validation: worlds apart from the training and the held-out ones on which the threshold of
-    ||M_d|| is chosen (calibrate_threshold), then scored on `dataset` as "segmentation_calibrated"
-    (with its "threshold" and "validation_miou") beside the fixed threshold's "segmentation"."""
+    `statistic` (of SEGMENTATION_STATISTICS) is chosen (calibrate_threshold), then scored on `dataset`
+    as "segmentation_calibrated" (with its "threshold" and "validation_miou") beside the fixed
+    threshold's "segmentation"."""
+    if statistic not in SEGMENTATION_STATISTICS:
+        raise ValueError(f"statistic: expected one of {', '.join(SEGMENTATION_STATISTICS)}, got {statistic!r}")
     kwargs = dict(batch_size=batch_size, max_batches=max_batches, moving_threshold=moving_threshold,
                   truth=segmentation_truth(truth), error_scale=error_scale, metric_depth=metric_depth)
-    result, motion, moving_gt = _evaluate(nets, dataset, **kwargs)
+    result, statistics, moving_gt = _evaluate(nets, dataset, **kwargs)
     if validation is not None:
-        threshold, on_validation = calibrate_threshold(*_evaluate(nets, validation, **kwargs)[1:])
-        result["segmentation_calibrated"] = {**segmentation_at(motion, moving_gt, threshold), "threshold": threshold,
-                                             "validation_miou": on_validation["miou"]}
+        _, on_validation, validation_gt = _evaluate(nets, validation, **kwargs)
+        threshold, chosen = calibrate_threshold(on_validation[statistic], validation_gt)
+        result["segmentation_calibrated"] = {**segmentation_at(statistics[statistic], moving_gt, threshold),
+                                             "threshold": threshold, "validation_miou": chosen["miou"]}
     return result
 
 
 def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, error_scale, metric_depth):
-    """(evaluate_networks' dict, ||M_d|| and the moving ground truth over the scored pixels of every frame)."""
+    """(evaluate_networks' dict, {statistic: its values}, the moving ground truth), the last two over the
+    scored pixels of every frame."""
     if not (error_scale >= 0 and math.isfinite(error_scale)):
         raise ValueError(f"error_scale: expected a finite number >= 0, got {error_scale}")
-    motions, labels = [], []
+    statistics, labels = {name: [] for name in SEGMENTATION_STATISTICS}, []
     depth_acc, unscaled_acc, ratios = metrics.MeanAccumulator(), metrics.MeanAccumulator(), []
     flows, rigid_flows = _FlowSplits(), _FlowSplits()
     confusion = metrics.ConfusionMatrix(2)
@@ -208,9 +239,11 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
                         "pose": torch.from_numpy(_true_step(dataset, k, i)).float()[None],
                         "flow": (item["flow_gt"][None], seq["flow_backward"][i][None])}
                 seg = {t: true[t] if t in truth else toward_truth(t, seg[t], true[t], error_scale) for t in seg}
-            motion = dynamic_motion(*seg["depth"], *seg["flow"], item["K"], seg["pose"])
-            confusion.add(moving_gt, motion > moving_threshold, scored_pixels(gt))
-            motions.append(motion[scored_pixels(gt)]), labels.append(moving_gt[scored_pixels(gt)])
+            frame = motion_statistics(*seg["depth"], *seg["flow"], item["K"], seg["pose"])
+            confusion.add(moving_gt, frame["motion"] > moving_threshold, scored_pixels(gt))
+            for name, values in frame.items():
+                statistics[name].append(values[scored_pixels(gt)])
+            labels.append(moving_gt[scored_pixels(gt)])
     result = {
         "depth": {**_pick(depth_acc.result(), DEPTH_METRICS), "abs_rel_unscaled": unscaled_acc.result()["abs_rel"],
                   "scale_ratio": _scale_ratio(ratios)},
@@ -219,8 +252,8 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
         "odometry": {**_odometry(dataset, step_poses), **_step_errors(dataset, metric_steps)},
         "segmentation": _segmentation(confusion),
     }
-    pooled = (np.concatenate(a) if a else np.zeros(0) for a in (motions, labels))
-    return (result, *pooled)
+    pooled = lambda arrays: np.concatenate(arrays) if arrays else np.zeros(0)  # noqa: E731
+    return result, {name: pooled(values) for name, values in statistics.items()}, pooled(labels)
 
 
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")

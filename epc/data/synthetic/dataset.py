@@ -23,7 +23,8 @@ class SyntheticSnippets(torch.utils.data.Dataset):
     def __init__(self, split: str = "train", num_sequences: int = 4, frames_per_sequence: int = 20, height: int = 128,
                  width: int = 416, stereo: bool = False, cache_dir: str | None = None, **options) -> None:
         if split not in SEED_BASES:
-            raise ValueError(f"SyntheticSnippets: split must be one of {', '.join(map(repr, SEED_BASES))}, got {split!r}")
+            raise ValueError(f"SyntheticSnippets: split must be one of {', '.join(map(repr, SEED_BASES))}, "
+                             f"got {split!r}")
         if frames_per_sequence < 3:
             raise ValueError(f"SyntheticSnippets: frames_per_sequence must be >= 3, got {frames_per_sequence}")
         base = SEED_BASES[split]
