@@ -121,7 +121,7 @@ class TrainConfig:
     # synthetic presets', as UFlow: docs/method.md, section 6).
     flow_scales: Optional[int] = 1
     # What the held-out moving mask thresholds once its threshold is chosen on the validation worlds
-    # (eval.json "segmentation_calibrated"; epc.protocols.synthetic.SEGMENTATION_STATISTICS): "motion" =
+    # (eval.json "segmentation_calibrated"; epc.metrics.SEGMENTATION_STATISTICS): "motion" =
     # ||M_d|| (the paper's), "motion_over_depth", "flow_residual". The fixed-threshold "segmentation" is
     # the paper's ||M_d|| > 0.5 m always.
     segmentation_statistic: str = "motion"
@@ -444,7 +444,7 @@ def validate(config: TrainConfig) -> TrainConfig:
     if config.flow_scales is not None and not 1 <= config.flow_scales <= 4:
         raise ValueError(f"config: flow_scales must be null or 1 to 4 (of the flow's 4 scales), "
                          f"got {config.flow_scales}")
-    from .protocols.synthetic import SEGMENTATION_STATISTICS
+    from .metrics import SEGMENTATION_STATISTICS
     if config.segmentation_statistic not in SEGMENTATION_STATISTICS:
         raise ValueError(f"config: segmentation_statistic must be one of {tuple(SEGMENTATION_STATISTICS)}, "
                          f"got {config.segmentation_statistic!r}")

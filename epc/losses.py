@@ -200,7 +200,7 @@ def flow_photometric_terms(I_t: torch.Tensor, sources: Sequence[torch.Tensor], f
     """(L_vs(F), L_s(F), [V_t per source]) of one scale, both directions of every source summed: each
     flow warps the other frame onto its own, masked by its own frame's visibility (the splat of the
     reverse flow). All 2 x sources flows of the scale go through one call of each operator, batched:
-    the same numbers as one call per flow, in fewer calls (docs/results.md, "The flow stages' step")."""
+    the same numbers as one call per flow, in fewer calls (docs/timings.md, "The flow stages' step")."""
     S, B = len(sources), I_t.shape[0]
     zero = I_t.new_zeros(())
     flows = torch.cat([*flows_ts, *flows_st])           # starting at t, .., t, s_1, .., s_S

@@ -284,7 +284,7 @@ class OptFlowNet(nn.Module):
         # and the 5 of each decoder; torch's default shrinks them (level-2 features' std 0.05 against
         # 0.23), and the decoders never learn to read the cost volume: trained on the rigid flow of
         # both sources for 200 steps, an OptFlowNet at torch's init stays at zero flow (EPE noc 3.78),
-        # at He's it reaches 2.92, 2.25 with the cosine cost (docs/results.md, "Why the flow did not learn").
+        # at He's it reaches 2.92, 2.25 with the cosine cost (docs/results.md, "OptFlowNet's initialisation and cost volume").
         if init == "he":
             he_init(self, 0.1)
         for head in [d.flow for d in self.decoders] + [self.context[-1]]:
@@ -326,7 +326,7 @@ class OptFlowNet(nn.Module):
         """image2 may be a list of S images (a target's sources): the flows to each, along the batch
         ((S*B, 2, h, w), in the order of the list). One pyramid pass over all images and one decoder
         pass over every pair and direction: the same numbers as separate calls in a quarter of the
-        layer calls, which at small sizes is much of a flow step's time (docs/results.md)."""
+        layer calls, which at small sizes is much of a flow step's time (docs/timings.md)."""
         others = [image2] if isinstance(image2, torch.Tensor) else list(image2)
         B, S = image1.shape[0], len(others)
         feats = self.features(torch.cat([image1, *others]))

@@ -69,7 +69,8 @@ CURVE_PANELS = (
                                                    ("rigid_flow", "epe_moving", "rigid flow of depth + pose"))),
     ("odometry 5-frame ATE, m (lower is better)", (("odometry", "ate_mean", "ATE"),)),
     ("segmentation IoU (higher is better)", (("segmentation", "miou", "mIoU"),
-                                             ("segmentation", "iou_moving", "IoU moving"))),
+                                             ("segmentation", "iou_moving", "IoU moving"),
+                                             ("segmentation_calibrated", "miou", "mIoU, validated threshold"))),
 )
 CURVE_COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44))   # RGB, one per line of a panel
 _TEXT, _AXIS, _STAGE, _GRID = (40, 40, 40), (90, 90, 90), (150, 150, 150), (232, 232, 232)

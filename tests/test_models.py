@@ -177,7 +177,7 @@ def _shifted_pairs(generator, n):
 def test_optflownet_learns_to_tell_opposite_shifts_apart_only_from_he_init(cost, init, learns):
     # The same target towards a source shifted one way and one shifted the other: only reading the
     # cost volume separates them. At torch's initialisation the decoders never learn to, and the
-    # network answers both pairs with one flow (docs/results.md, "Why the flow did not learn").
+    # network answers both pairs with one flow (docs/results.md, "OptFlowNet's initialisation and cost volume").
     torch.manual_seed(0)
     generator = torch.Generator().manual_seed(1)
     net = OptFlowNet(width=0.25, cost=cost, init=init)

@@ -710,6 +710,8 @@ def test_synthetic_baselines_by_hand():
     assert d["rmse_log"] == pytest.approx((math.sqrt((math.log(2) ** 2 + math.log(1.25) ** 2) / 2)
                                            + math.log(4)) / 2, rel=1e-6)
     assert (d["a1"], d["a2"], d["a3"]) == (0.0, 0.25, 0.25)   # ratios 2, 1.25 | 4
+    # Unscaled is the same constant; gt / pred over the scored pixels: 2, 0.8 | 4, median 2.
+    assert d["abs_rel_unscaled"] == d["abs_rel"] and d["scale_ratio"] == pytest.approx(2.0)
     # Zero flow: EPE = |gt|, pooled over pixels. occluded = occlusion > 0.5: image 1 pixels 1, 2.
     f = b["flow"]
     assert f["epe_all"] == pytest.approx((5 + 1 + 10 + 0 + 4 * 2) / 8, rel=1e-6)

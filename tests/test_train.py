@@ -50,6 +50,11 @@ def test_every_stage_runs_and_writes_the_evaluation(tmp_path):
             assert key in saved[task] and key in saved["baselines"][task]
     assert list(saved["stages"]) == [s.name for s in tiny_config().stages]
     assert saved["protocol"]["moving_threshold"] == 0.5   # the synthetic protocol's, in metres
+    # Every stage end also scores the mask at the threshold chosen on the validation worlds; a mono run's
+    # segmentation takes the median-scaled depth.
+    assert all("threshold" in stage["segmentation_calibrated"] for stage in saved["stages"].values())
+    assert saved["protocol"]["segmentation_depth"] == "median_scaled"
+    assert {"abs_rel_unscaled", "scale_ratio"} <= set(saved["depth"]) and "epe_moving" in saved["rigid_flow"]
     assert result["depth"]["abs_rel"] == saved["depth"]["abs_rel"]
     assert (tmp_path / "config.json").exists() and (tmp_path / "checkpoint.pt").exists()
     assert any((tmp_path / "tensorboard").iterdir())
@@ -269,21 +274,21 @@ def test_kitti_presets_follow_the_paper():
 
 
 def test_default_run_departs_from_the_paper_only_where_measured():
-    # lambda_ds 0.01 (the paper's 1 flattens the mean-normalised disparity), lambda_mc 0 (the short
-    # stage 2's flow is worse than zero flow), the per-pixel minimum reprojection in stage 1, and in the
-    # rounds' flow stages lambda_fc 1 at lr 2e-4 over every pixel (the paper's "all region" ablation); every other lambda,
-    # alpha_s and learning rate is Algorithm 1's.
+    # lambda_ds 0.01 (the paper's 1 flattens the mean-normalised disparity), lambda_mc 0, the per-pixel
+    # minimum reprojection in stage 1, the flow stages at lr 2e-3 with the photometric terms on the finest
+    # scale, and in the rounds lambda_fc 1 on the paper's region (1 - V); every other lambda, alpha_s and
+    # learning rate is Algorithm 1's.
     c = cfg.preset("default")
-    assert c.reprojection == "min" and c.fc_region == "all" and c.model.flow_cost == "cosine"
+    assert c.reprojection == "min" and c.fc_region == "occluded" and c.model.flow_cost == "cosine"
+    assert c.flow_scales == 1
     assert [s.lambdas for s in c.stages[:4]] == [[1, 0, 0.01, 0, 0, 0, 0], [0, 1, 0, 1, 0, 0, 0],
                                                  [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 1.0]]
-    assert [s.lr for s in c.stages] == [2e-4, 2e-4, 2e-5, 2e-4, 2e-5, 2e-4]
+    assert [s.lr for s in c.stages] == [2e-4, 2e-3, 2e-5, 2e-3, 2e-5, 2e-3]
     assert [s.alpha_s for s in c.stages] == [0, 0, 0.01, 0.01, 0.01, 0.01]
 
 
 def test_stereo_and_bf16_steps_are_finite(tmp_path):
-    c = tiny_config(steps=1, precision="bf16")
-    c.data.stereo = True
+    c = cfg.with_stereo(tiny_config(steps=1, precision="bf16"))
     c.stages = c.stages[:3]
     result = train(c, str(tmp_path), progress=False)
     assert result["depth"]["abs_rel"] == result["depth"]["abs_rel"]   # not NaN

@@ -18,5 +18,5 @@ from .odometry import (ALIGNMENTS, ATE_SNIPPET_LEN, ODOM_SEGMENT_LENGTHS, ODOM_S
                        ate_5frame, ate_5frame_sequence, kitti_odometry_errors, odometry_toolbox_eval,
                        relative_pose_errors, step_errors, trajectory_ate, trajectory_distances, umeyama_alignment)
 from .sceneflow import (SceneFlowAccumulator, disparity_errors, mono_sceneflow_disparities, sceneflow_outliers)
-from .segmentation import (KITTI_MOVING_THRESHOLD, SYNTHETIC_MOVING_THRESHOLD, ConfusionMatrix,
+from .segmentation import (KITTI_MOVING_THRESHOLD, SEGMENTATION_STATISTICS, SYNTHETIC_MOVING_THRESHOLD, ConfusionMatrix,
                            segmentation_scores)

@@ -31,6 +31,7 @@ import torch
 import epc_ops
 
 from .. import metrics
+from ..metrics import SEGMENTATION_STATISTICS
 from ..geometry import interpolate_transform, invert_transform
 from ..data.synthetic import SyntheticSnippets
 from ..hmp import channel_norm, parse_motion
@@ -85,12 +86,6 @@ def dynamic_motion(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: tor
     return motion_statistics(depth_t, depth_next, flow_ts, flow_st, K, T_next)["motion"]
 
 
-# What a calibrated moving mask may threshold, per pixel (evaluate_networks(statistic=...)).
-SEGMENTATION_STATISTICS = {
-    "motion": "||M_d||, metres per frame (the paper's)",
-    "motion_over_depth": "||M_d|| / D_t (scale-free)",
-    "flow_residual": "|F - rigid flow| / max(|rigid flow|, 1 px) (2D, relative)",
-}
 
 
 def motion_statistics(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,

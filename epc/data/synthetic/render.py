@@ -19,7 +19,7 @@ RENDER_THREADS frame threads, default 2, seldom wait for the GIL), torch's own t
 pinned to one meanwhile (OpenMP threads spinning at barriers cost more than they bring on
 a shared machine). The output is deterministic for a seed (and independent of the thread
 count) and cached by every generation parameter plus CACHE_VERSION. At 128x416 with 2 x 2
-supersampling it renders 53-60 frames/s on an otherwise idle 2-core Intel Xeon (docs/results.md, "Synthetic world renderer", has the
+supersampling it renders 53-60 frames/s on an otherwise idle 2-core Intel Xeon (docs/timings.md, "Synthetic world renderer", has the
 measurements).
 """
 import contextlib
