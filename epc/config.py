@@ -150,7 +150,7 @@ PAPER_STEREO_WEIGHTS = (4.0, 10.0, 1.0)   # cvs, cs (the paper's), left-right (u
 # match of a pixel lies fx * baseline * disp pixels away; with fx = 0.58 W (KITTI's and the synthetic
 # world's) and KITTI's 0.54 m baseline that is 0.047 W at DepthNet's start (sigmoid 0.5) and at most
 # 0.094 W. The mono range 10 sigmoid + 0.01 starts at 1.6 W: every match outside the partner image, no
-# stereo gradient (docs/method.md, section 6).
+# stereo gradient (docs/method.md, section 5).
 STEREO_DISPARITY_RANGE = {"max_disp": 0.3, "min_disp": 0.0}
 
 

@@ -50,11 +50,8 @@ def build_datasets(config: cfg.TrainConfig) -> tuple[Dataset, Dataset | None]:
     video / frames (held out: the last data.held_out_fraction of each video's frames)."""
     d = config.data
     if d.source == "synthetic":
-        cache = os.path.expanduser(d.cache_dir) if d.cache_dir else None
-        common = dict(frames_per_sequence=d.frames_per_sequence, height=d.height, width=d.width, stereo=d.stereo,
-                      cache_dir=cache)
-        return (SyntheticSnippets("train", d.train_sequences, **common),
-                SyntheticSnippets("test", d.test_sequences, **common))
+        return (SyntheticSnippets("train", d.train_sequences, **_synthetic_options(d)),
+                SyntheticSnippets("test", d.test_sequences, **_synthetic_options(d)))
     if d.source in ("video", "frames"):   # one's own footage: the held-out part is its last frames
         from .data.other import footage_snippets
         return footage_snippets(d.root, d.source, d.height, d.width, d.intrinsics, d.fov_deg, d.held_out_fraction)
@@ -69,9 +66,13 @@ def build_validation_set(config: cfg.TrainConfig) -> Dataset | None:
     d = config.data
     if d.source != "synthetic" or d.validation_sequences == 0:
         return None
-    return SyntheticSnippets("validation", d.validation_sequences, frames_per_sequence=d.frames_per_sequence,
-                             height=d.height, width=d.width, stereo=d.stereo,
-                             cache_dir=os.path.expanduser(d.cache_dir) if d.cache_dir else None)
+    return SyntheticSnippets("validation", d.validation_sequences, **_synthetic_options(d))
+
+
+def _synthetic_options(d: cfg.DataConfig) -> dict[str, Any]:
+    """SyntheticSnippets' keyword arguments of a data configuration, but the split and world count."""
+    return dict(frames_per_sequence=d.frames_per_sequence, height=d.height, width=d.width, stereo=d.stereo,
+                cache_dir=os.path.expanduser(d.cache_dir) if d.cache_dir else None)
 
 
 def save_checkpoint(path: str, state: Mapping[str, Any]) -> None:

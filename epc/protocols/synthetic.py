@@ -59,7 +59,6 @@ def protocol(metric_depth: bool = False, statistic: str = "motion") -> dict[str,
             "moving_threshold": metrics.SYNTHETIC_MOVING_THRESHOLD}
 
 
-
 def scored_pixels(gt: np.ndarray) -> np.ndarray:
     """The pixels with depth ground truth inside the protocol's range (not the sky): depth and
     segmentation are scored there."""
@@ -84,8 +83,6 @@ def dynamic_motion(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: tor
                    K: torch.Tensor, T_next: torch.Tensor) -> np.ndarray:
     """||M_d|| (H, W) of one frame, the statistic moving_mask thresholds (the same inputs)."""
     return motion_statistics(depth_t, depth_next, flow_ts, flow_st, K, T_next)["motion"]
-
-
 
 
 def motion_statistics(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
