@@ -12,29 +12,30 @@ from epc.losses import stereo_terms
 from epc.runs import build_networks
 from epc.training import collate
 
-pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
-
-
 def _stereo_batch(config, frames=5, items=(1, 2)):
     data = SyntheticSnippets("train", num_sequences=1, frames_per_sequence=frames, height=config.data.height,
                              width=config.data.width, stereo=True, cache_dir=None)
     return collate(data, list(items))
 
 
-def _cvs_and_gradient(depth_net, batch):
-    """cvs of the finest scale and d cvs / d (left disparity) per pixel."""
+def _cvs(depth_net, batch):
+    """(the stereo view-synthesis term of the finest scale, DepthNet's finest disparities)."""
     disp = depth_net(batch["target"])[0]
+    return stereo_terms(batch["target"], batch["target_right"], disp, batch["K"], batch["baseline"])["cvs"], disp
+
+
+def _cvs_and_gradient(depth_net, batch):
+    """cvs and d cvs / d (left disparity) per pixel."""
+    cvs, disp = _cvs(depth_net, batch)
     disp.retain_grad()
-    cvs = stereo_terms(batch["target"], batch["target_right"], disp, batch["K"], batch["baseline"])["cvs"]
     cvs.backward()
-    return float(cvs), disp.grad[:, :1]
+    return float(cvs.detach()), disp.grad[:, :1]
 
 
 def _train_cvs(depth_net, batch, steps, lr=1e-3):
     optimizer = torch.optim.Adam(depth_net.parameters(), lr=lr)
     for _ in range(steps):
-        disp = depth_net(batch["target"])[0]
-        cvs = stereo_terms(batch["target"], batch["target_right"], disp, batch["K"], batch["baseline"])["cvs"]
+        cvs, _ = _cvs(depth_net, batch)
         optimizer.zero_grad()
         cvs.backward()
         optimizer.step()
@@ -55,7 +56,7 @@ def test_stereo_default_has_a_stereo_gradient_at_initialisation_and_learns():
     assert (grad.abs() > 0).float().mean() > 0.8            # measured 0.88: all but the strip whose match leaves
     _train_cvs(net, batch, steps=8)
     after, _ = _cvs_and_gradient(net, batch)
-    assert after < before - 0.02                              # measured 0.58 -> 0.47
+    assert after < before - 0.02                              # measured 0.48 -> 0.41
 
 
 def test_the_mono_disparity_range_gives_the_stereo_terms_no_gradient():
@@ -63,7 +64,7 @@ def test_the_mono_disparity_range_gives_the_stereo_terms_no_gradient():
     config = cfg.preset("default")
     config.data.stereo = True
     _, grad = _cvs_and_gradient(_depth_net(config), _stereo_batch(config))
-    assert (grad.abs() > 0).float().mean() < 0.05
+    assert (grad.abs() > 0).float().mean() < 0.05            # measured 0.003
 
 
 def test_kitti_stereo_preset_has_a_stereo_gradient_at_kitti_size():
