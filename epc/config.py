@@ -182,7 +182,7 @@ def with_stereo(config: TrainConfig) -> TrainConfig:
 
 def preset(name: str) -> TrainConfig:
     """'default' (synthetic, minutes on a CPU), 'synthetic-long' (the same world and networks, about 4x
-    the steps: about half an hour on 2 CPU cores), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
+    the steps: about 20 minutes on 2 CPU cores), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
     if name == "default":
         return TrainConfig()
     if name == "synthetic-long":
