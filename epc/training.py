@@ -348,10 +348,10 @@ def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress:
     os.makedirs(out_dir, exist_ok=True)
     nets = build_networks(config)
     train_set, test_set = build_datasets(config)
-    validation_set = build_validation_set(config) if writer_rank else None
     if config.data.stereo:   # refused before any work where the stereo terms could not teach DepthNet
         sample = train_set[0]
         cfg.check_stereo_reach(config, sample["K"], sample["baseline"], sample["target"].shape[-1])
+    validation_set = build_validation_set(config) if writer_rank else None
     stage_index, step, results, optimizer_state = 0, 0, {"stages": {}, "curve": []}, None
     if state is not None:
         for name, net in nets.items():

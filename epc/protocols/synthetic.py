@@ -59,6 +59,9 @@ def protocol(metric_depth: bool = False, statistic: str = "motion") -> dict[str,
             "moving_threshold": metrics.SYNTHETIC_MOVING_THRESHOLD}
 
 
+PROTOCOL = protocol()
+
+
 def scored_pixels(gt: np.ndarray) -> np.ndarray:
     """The pixels with depth ground truth inside the protocol's range (not the sky): depth and
     segmentation are scored there."""
@@ -76,13 +79,7 @@ def moving_mask(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.
     """The protocol's moving mask of one frame, (H, W) bool: the HMP's ||M_d|| > threshold of metric
     inputs: depths (1, 1, H, W) in metres, flows (1, 2, H, W) t->t+1 and t+1->t, K (3, 3) and
     T_next = T_{t->t+1} (1, 4, 4) with its translation in metres."""
-    return dynamic_motion(depth_t, depth_next, flow_ts, flow_st, K, T_next) > threshold
-
-
-def dynamic_motion(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
-                   K: torch.Tensor, T_next: torch.Tensor) -> np.ndarray:
-    """||M_d|| (H, W) of one frame, the statistic moving_mask thresholds (the same inputs)."""
-    return motion_statistics(depth_t, depth_next, flow_ts, flow_st, K, T_next)["motion"]
+    return motion_statistics(depth_t, depth_next, flow_ts, flow_st, K, T_next)["motion"] > threshold
 
 
 def motion_statistics(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
@@ -95,9 +92,6 @@ def motion_statistics(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: 
             "flow_residual": (parsed.visibility * residual)[0, 0].numpy()}
 
 
-PROTOCOL = protocol()
-
-
 def candidate_thresholds(values: np.ndarray, count: int = 100) -> np.ndarray:
     """The thresholds a calibration tries: quantiles 0.5 to 0.999 of the statistic's values (a mask that
     marks half the pixels or more cannot have the best mIoU where few pixels move)."""
@@ -106,17 +100,30 @@ def candidate_thresholds(values: np.ndarray, count: int = 100) -> np.ndarray:
 
 def segmentation_at(motion: np.ndarray, moving_gt: np.ndarray, threshold: float) -> dict[str, float]:
     """The protocol's scores of the mask motion > threshold (pooled pixels: 1-D arrays)."""
-    return _segmentation(metrics.ConfusionMatrix(2).add(moving_gt, motion > threshold))
+    return segmentation_over_thresholds(motion, moving_gt, [threshold])[0]
+
+
+def segmentation_over_thresholds(motion: np.ndarray, moving_gt: np.ndarray, thresholds: Sequence[float]
+                                 ) -> list[dict[str, float]]:
+    """The protocol's scores of the masks motion > t for each threshold t (pooled pixels: 1-D arrays),
+    counted from the sorted values of each class: one sort, not a pass over the pixels a threshold."""
+    moving, static = np.sort(motion[moving_gt]), np.sort(motion[~moving_gt])
+    scores = []
+    for t in thresholds:
+        hits, false_alarms = (v.size - np.searchsorted(v, t, "right") for v in (moving, static))
+        confusion = metrics.ConfusionMatrix(2)
+        confusion.matrix[:] = [[static.size - false_alarms, false_alarms], [moving.size - hits, hits]]
+        scores.append(_segmentation(confusion))
+    return scores
 
 
 def calibrate_threshold(motion: np.ndarray, moving_gt: np.ndarray, grid: Sequence[float] | None = None
                         ) -> tuple[float, dict[str, float]]:
     """(the threshold of the grid (default candidate_thresholds) whose mask scores the highest mIoU, its
     scores) on pooled pixels."""
-    grid = candidate_thresholds(motion) if grid is None else grid
-    scored = [(segmentation_at(motion, moving_gt, float(t)), float(t)) for t in grid]
-    best, threshold = max(scored, key=lambda st: st[0]["miou"])
-    return threshold, best
+    grid = [float(t) for t in (candidate_thresholds(motion) if grid is None else grid)]
+    best = max(zip(segmentation_over_thresholds(motion, moving_gt, grid), grid), key=lambda st: st[0]["miou"])
+    return best[1], best[0]
 
 
 # The segmentation's inputs that `evaluate_networks(truth=...)` can take from the ground truth.
@@ -208,13 +215,14 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
         rigid = epc_ops.rigid_flow(depth_t, batch["K"], poses[:, 1].float())[0]   # scale-free: depth and pose agree
         for b, item in enumerate(items):
             gt, pred = item["depth_gt"][0].numpy(), depth_t[b, 0].numpy()
+            scored = scored_pixels(gt)
             depth_acc.add(metrics.eval_depth_kitti(gt, pred, median_scaling=True, cap=DEPTH_CAP, garg_crop=False))
             unscaled_acc.add(metrics.eval_depth_kitti(gt, pred, median_scaling=False, cap=DEPTH_CAP, garg_crop=False))
-            ratios.append(gt[scored_pixels(gt)] / pred[scored_pixels(gt)])
+            ratios.append(gt[scored] / pred[scored])
             flow_gt, occlusion, moving_gt = (item["flow_gt"].numpy(), item["occlusion_gt"][0].numpy(),
                                              item["moving_gt"][0].numpy() > 0.5)
             flows.add(flow_gt, occlusion, flow_ts[b].numpy(), moving_gt)
-            rigid_flows.add_region("moving", flow_gt, moving_gt & (occlusion <= 0.5), rigid[b].numpy())
+            rigid_flows.add_region("moving", flow_gt, visible(moving_gt, occlusion), rigid[b].numpy())
             k, i = int(item["sequence"]), int(item["frame"])
             step_poses[(k, i)] = poses[b, 1].numpy()                       # T_{i -> i+1}
             step_poses.setdefault((k, i - 1), invert_transform(poses[b:b + 1, 0])[0].numpy())  # T_{i-1 -> i}
@@ -232,10 +240,10 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
                         "flow": (item["flow_gt"][None], seq["flow_backward"][i][None])}
                 seg = {t: true[t] if t in truth else toward_truth(t, seg[t], true[t], error_scale) for t in seg}
             frame = motion_statistics(*seg["depth"], *seg["flow"], item["K"], seg["pose"])
-            confusion.add(moving_gt, frame["motion"] > moving_threshold, scored_pixels(gt))
+            confusion.add(moving_gt, frame["motion"] > moving_threshold, scored)
             for name, values in frame.items():
-                statistics[name].append(values[scored_pixels(gt)])
-            labels.append(moving_gt[scored_pixels(gt)])
+                statistics[name].append(values[scored])
+            labels.append(moving_gt[scored])
     result = {
         "depth": {**_pick(depth_acc.result(), DEPTH_METRICS), "abs_rel_unscaled": unscaled_acc.result()["abs_rel"],
                   "scale_ratio": _scale_ratio(ratios)},
@@ -244,16 +252,20 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
         "odometry": {**_odometry(dataset, step_poses), **_step_errors(dataset, metric_steps)},
         "segmentation": _segmentation(confusion),
     }
-    pooled = lambda arrays: np.concatenate(arrays) if arrays else np.zeros(0)  # noqa: E731
-    return result, {name: pooled(values) for name, values in statistics.items()}, pooled(labels)
+    return result, {name: _pooled(values) for name, values in statistics.items()}, _pooled(labels)
 
 
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
+def _pooled(arrays):
+    """The per-image 1-D arrays as one."""
+    return np.concatenate(arrays) if arrays else np.zeros(0)
+
+
 def _scale_ratio(ratios):
     """The median of gt / pred over the scored pixels of every image (NaN where none was scored)."""
-    ratios = np.concatenate(ratios) if ratios else np.zeros(0)
+    ratios = _pooled(ratios)
     return float(np.median(ratios)) if ratios.size else math.nan
 
 
@@ -316,6 +328,11 @@ def _pooled_ate(dataset, trajectories):
     return {"ate_mean": mean, "ate_std": math.sqrt(var)}
 
 
+def visible(moving: np.ndarray, occlusion: np.ndarray) -> np.ndarray:
+    """The moving objects' pixels that are not occluded in the next frame, where epe_moving is scored."""
+    return moving & (occlusion <= 0.5)
+
+
 class _FlowSplits:
     """EPE pooled over the pixels of all images, for all / non-occluded / occluded pixels and, where
     the moving objects are given, their visible pixels ("moving")."""
@@ -328,7 +345,7 @@ class _FlowSplits:
         for name, valid in (("all", np.ones_like(occluded)), ("noc", ~occluded), ("occ", occluded)):
             self.add_region(name, gt, valid, pred)
         if moving is not None:
-            self.add_region("moving", gt, moving & ~occluded, pred)
+            self.add_region("moving", gt, visible(moving, occlusion), pred)
 
     def add_region(self, name, gt, valid, pred):
         if valid.any():
