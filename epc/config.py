@@ -95,8 +95,9 @@ def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_
 def synthetic_schedule(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_flow_round: int
                        ) -> list[StageConfig]:
     """Algorithm 1 with the synthetic presets' measured departures (docs/method.md, section 6): lambda_ds
-    0.01, every flow stage at lr 2e-3, lambda_mc 0 in the rounds, lambda_fc 1 (over TrainConfig.fc_region)."""
-    return algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, ds=0.01, mc=0.0, fc=1.0,
+    0.01, every flow stage at lr 2e-3, lambda_mc 0 in the rounds; lambda_fc stays the paper's 0.005 (over
+    TrainConfig.fc_region): a larger one teaches OptFlowNet the rigid flow on the moving cars too."""
+    return algorithm1(steps_depth, steps_flow, steps_depth_round, steps_flow_round, ds=0.01, mc=0.0,
                       lr_flow=2e-3, lr_flow_round=2e-3)
 
 
@@ -105,9 +106,9 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with measured departures:
-    # lambda_ds 0.01, the flow stages at lr 2e-3, lambda_mc 0 in the rounds, lambda_fc 1 (docs/method.md,
-    # section 6; numbers in docs/results.md).
-    stages: List[StageConfig] = field(default_factory=lambda: synthetic_schedule(2200, 1000, 70, 500))
+    # lambda_ds 0.01, the flow stages at lr 2e-3, lambda_mc 0 in the rounds (docs/method.md, section 6;
+    # numbers in docs/results.md).
+    stages: List[StageConfig] = field(default_factory=lambda: synthetic_schedule(2200, 2000, 70, 500))
     # L_vs(D) where no flow exists (stage 1): "min" = per-pixel minimum over the sources (monodepth2),
     # "inside_mean" = the paper's sum over sources (V = 1) over in-view matches; see
     # epc.losses.rigid_view_synthesis_without_flow.
@@ -135,8 +136,8 @@ class TrainConfig:
     eval_batches: Optional[int] = None  # limit held-out evaluation batches (None: all)
     # Held-out evaluation before the first step and every curve_every steps inside the stages (besides every
     # stage end), for the learning curves (eval.json "curve", curves.png, TensorBoard heldout/*); None: stage
-    # ends only. 200: 10 points inside the default run's stage 1, 4 inside 2_flow, 2 inside each 500-step
-    # round (the cost: README).
+    # ends only. 200: 10 points inside the default run's stage 1, 9 inside 2_flow, 2 inside each 500-step
+    # round.
     curve_every: Optional[int] = 200
     # [cvs, cs, left-right]: the paper's 4 and 10, but cs scaled with lambda_ds as the synthetic schedule
     # scales it (0.01 for the paper's 1): at 10 DepthNet's right disparity is held a thousand times
@@ -181,8 +182,8 @@ def with_stereo(config: TrainConfig) -> TrainConfig:
 
 
 def preset(name: str) -> TrainConfig:
-    """'default' (synthetic, minutes on a CPU), 'synthetic-long' (the same world and networks, about 4x
-    the steps: about 20 minutes on 2 CPU cores), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
+    """'default' (synthetic, minutes on a CPU), 'synthetic-long' (the same world and networks, about 3x
+    the steps: about 2.5x the default run's time), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
     if name == "default":
         return TrainConfig()
     if name == "synthetic-long":

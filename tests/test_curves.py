@@ -126,15 +126,15 @@ def test_curve_every_is_validated_and_the_default_run_gets_its_points():
     with pytest.raises(ValueError, match=re.escape("curve_every must be >= 1, got 0")):
         cfg.validate(cfg.apply_override(cfg.preset("default"), "curve_every=0"))
     assert cfg.validate(cfg.apply_override(cfg.preset("default"), "curve_every=null")).curve_every is None
-    # curve_every 200: stage 1 (2,200 steps) at 200, ..., 2,000; 2_flow (1,000 steps) at 200, 400, 600, 800;
+    # curve_every 200: stage 1 (2,200 steps) at 200, ..., 2,000; 2_flow (2,000 steps) at 200, ..., 1,800;
     # the 3b rounds (500 steps) at 200 and 400, the 3a rounds (70 steps) at their ends only: with step 0
-    # and the six stage ends, 25 points.
+    # and the six stage ends, 30 points.
     c = cfg.preset("default")
     inside = [(s.name, k) for s in c.stages for k in range(1, s.steps + 1) if train_module.curve_due(s, k, c)]
     assert inside == [("1_depth_motion", k) for k in range(200, 2200, 200)] + [
-        ("2_flow", 200), ("2_flow", 400), ("2_flow", 600), ("2_flow", 800),
+        ("2_flow", k) for k in range(200, 2000, 200)] + [
         ("3b_flow_round1", 200), ("3b_flow_round1", 400), ("3b_flow_round2", 200), ("3b_flow_round2", 400)]
-    assert 1 + len(inside) + len(c.stages) == 25
+    assert 1 + len(inside) + len(c.stages) == 30
     off = cfg.apply_override(cfg.preset("default"), "curve_every=null")
     assert not any(train_module.curve_due(s, k, off) for s in off.stages for k in range(1, s.steps + 1))
 

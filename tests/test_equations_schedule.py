@@ -57,20 +57,20 @@ def test_kitti_stereo_preset():
 
 
 def _default_stages(steps):
-    # Algorithm 1 shortened, with its documented departures: lambda_ds 0.01, lambda_mc 0, and the rounds'
-    # flow stages at lr 2e-4 with lambda_fc 1 over every pixel.
+    # Algorithm 1 shortened, with its documented departures: lambda_ds 0.01, lambda_mc 0, and every flow
+    # stage at lr 2e-3; lambda_fc is the paper's 0.005.
     s1, s2, s3a, s3b = steps
     return [(NAMES[0], KINDS[0], [1, 0, 0.01, 0, 0, 0, 0], 0.0, 2e-4, s1),
             (NAMES[1], KINDS[1], [0, 1, 0, 1, 0, 0, 0], 0.0, 2e-3, s2),
             (NAMES[2], KINDS[2], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, s3a),
-            (NAMES[3], KINDS[3], [0, 1, 0, 1, 0, 0, 1.0], 0.01, 2e-3, s3b),
+            (NAMES[3], KINDS[3], [0, 1, 0, 1, 0, 0, 0.005], 0.01, 2e-3, s3b),
             (NAMES[4], KINDS[4], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, s3a),
-            (NAMES[5], KINDS[5], [0, 1, 0, 1, 0, 0, 1.0], 0.01, 2e-3, s3b)]
+            (NAMES[5], KINDS[5], [0, 1, 0, 1, 0, 0, 0.005], 0.01, 2e-3, s3b)]
 
 
 def test_default_preset_as_configured():
     c = cfg.preset("default")
-    assert _table(c.stages) == _default_stages((2200, 1000, 70, 500))
+    assert _table(c.stages) == _default_stages((2200, 2000, 70, 500))
     assert c.reprojection == "min" and c.fc_region == "occluded" and c.flow_scales == 1
     assert c.stereo_weights == [4.0, 0.1, 1.0] and c.data.batch_size == 4
     stereo = cfg.with_stereo(cfg.preset("default"))

@@ -276,13 +276,13 @@ def test_kitti_presets_follow_the_paper():
 def test_default_run_departs_from_the_paper_only_where_measured():
     # lambda_ds 0.01 (the paper's 1 flattens the mean-normalised disparity), lambda_mc 0, the per-pixel
     # minimum reprojection in stage 1, the flow stages at lr 2e-3 with the photometric terms on the finest
-    # scale, and in the rounds lambda_fc 1 on the paper's region (1 - V); every other lambda, alpha_s and
-    # learning rate is Algorithm 1's.
+    # scale, and L_fc on the paper's region (1 - V) at the paper's lambda_fc; every other lambda, alpha_s
+    # and learning rate is Algorithm 1's.
     c = cfg.preset("default")
     assert c.reprojection == "min" and c.fc_region == "occluded" and c.model.flow_cost == "cosine"
     assert c.flow_scales == 1
     assert [s.lambdas for s in c.stages[:4]] == [[1, 0, 0.01, 0, 0, 0, 0], [0, 1, 0, 1, 0, 0, 0],
-                                                 [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 1.0]]
+                                                 [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 0.005]]
     assert [s.lr for s in c.stages] == [2e-4, 2e-3, 2e-5, 2e-3, 2e-5, 2e-3]
     assert [s.alpha_s for s in c.stages] == [0, 0, 0.01, 0.01, 0.01, 0.01]
 
