@@ -26,8 +26,9 @@ class Clock:
 
 def run_bar(file, total, steps, seconds_per_step, **kwargs):
     bar = ProgressBar("1_depth_motion", total, "it", file=file, **kwargs)
-    if bar.enabled:
-        bar.clock = clock = Clock(bar.last_time)
+    if bar.enabled:   # a clock from 0: whole seconds add up exactly (from time.monotonic() they round)
+        bar.clock = clock = Clock(0.0)
+        bar.last_time = 0.0
     for done in range(kwargs.get("initial", 0) + 1, steps + 1):
         if bar.enabled:
             clock.now += seconds_per_step
