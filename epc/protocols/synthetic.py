@@ -179,22 +179,24 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
     if statistic not in SEGMENTATION_STATISTICS:
         raise ValueError(f"statistic: expected one of {', '.join(SEGMENTATION_STATISTICS)}, got {statistic!r}")
     kwargs = dict(batch_size=batch_size, max_batches=max_batches, moving_threshold=moving_threshold,
-                  truth=segmentation_truth(truth), error_scale=error_scale, metric_depth=metric_depth)
-    result, statistics, moving_gt = _evaluate(nets, dataset, **kwargs)
+                  truth=segmentation_truth(truth), error_scale=error_scale, metric_depth=metric_depth,
+                  statistic=statistic)
+    result, values, moving_gt = _evaluate(nets, dataset, **kwargs)
     if validation is not None:
         _, on_validation, validation_gt = _evaluate(nets, validation, **kwargs)
-        threshold, chosen = calibrate_threshold(on_validation[statistic], validation_gt)
-        result["segmentation_calibrated"] = {**segmentation_at(statistics[statistic], moving_gt, threshold),
+        threshold, chosen = calibrate_threshold(on_validation, validation_gt)
+        result["segmentation_calibrated"] = {**segmentation_at(values, moving_gt, threshold),
                                              "threshold": threshold, "validation_miou": chosen["miou"]}
     return result
 
 
-def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, error_scale, metric_depth):
-    """(evaluate_networks' dict, {statistic: its values}, the moving ground truth), the last two over the
-    scored pixels of every frame."""
+def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, error_scale, metric_depth,
+              statistic):
+    """(evaluate_networks' dict, the values of `statistic`, the moving ground truth), the last two over
+    the scored pixels of every frame."""
     if not (error_scale >= 0 and math.isfinite(error_scale)):
         raise ValueError(f"error_scale: expected a finite number >= 0, got {error_scale}")
-    statistics, labels = {name: [] for name in SEGMENTATION_STATISTICS}, []
+    values, labels = [], []
     depth_acc, unscaled_acc, ratios = metrics.MeanAccumulator(), metrics.MeanAccumulator(), []
     flows, rigid_flows = _FlowSplits(), _FlowSplits()
     confusion = metrics.ConfusionMatrix(2)
@@ -241,9 +243,7 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
                 seg = {t: true[t] if t in truth else toward_truth(t, seg[t], true[t], error_scale) for t in seg}
             frame = motion_statistics(*seg["depth"], *seg["flow"], item["K"], seg["pose"])
             confusion.add(moving_gt, frame["motion"] > moving_threshold, scored)
-            for name, values in frame.items():
-                statistics[name].append(values[scored])
-            labels.append(moving_gt[scored])
+            values.append(frame[statistic][scored]), labels.append(moving_gt[scored])
     result = {
         "depth": {**_pick(depth_acc.result(), DEPTH_METRICS), "abs_rel_unscaled": unscaled_acc.result()["abs_rel"],
                   "scale_ratio": _scale_ratio(ratios)},
@@ -252,7 +252,7 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
         "odometry": {**_odometry(dataset, step_poses), **_step_errors(dataset, metric_steps)},
         "segmentation": _segmentation(confusion),
     }
-    return result, {name: _pooled(values) for name, values in statistics.items()}, _pooled(labels)
+    return result, _pooled(values), _pooled(labels)
 
 
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
