@@ -6,16 +6,27 @@ import difflib
 import json
 import math
 import os
+import re
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, List, Optional
+
+from .atomic import atomic_write
 
 STAGE_KINDS = ("depth_motion", "flow")
 KITTI_SPLITS = ("eigen_zhou", "all")
 PRESETS = ("default", "synthetic-long", "kitti-mono", "kitti-stereo")
 PRECISIONS = ("fp32", "bf16")
 SOURCES = ("synthetic", "kitti", "video", "frames")
+# The method's choices, here so that validation needs no method module (epc.models, epc.losses and
+# epc.metrics read them from here).
+FLOW_COSTS = ("dot", "cosine")      # OptFlowNet's cost volume
+INITS = ("he", "pytorch")           # the networks' initialisations
+REPROJECTIONS = ("min", "inside_mean")                        # L_vs(D) without flow
+FC_REGIONS = ("occluded", "occluded_or_out_of_view", "all")   # where L_fc applies
+# What a calibrated moving mask may threshold (epc.metrics.SEGMENTATION_STATISTICS describes each).
+SEGMENTATION_STATISTIC_NAMES = ("motion", "motion_over_depth", "flow_residual")
 MAX_PIXELS = 2**31 - 1   # the C++ operators index an image plane with 32-bit integers
 
 
@@ -57,17 +68,43 @@ class ModelConfig:
     flow_cost: str = "cosine"
     flow_init: str = "he"
     motion_init: str = "he"            # MotionNet's: "he" or "pytorch" (epc.models.MotionNet)
-    # DepthNet's: "pytorch" or "he" (but the disparity heads; measured, not kept: docs/results.md)
+    # DepthNet's: "pytorch" or "he" (but the disparity heads; "he" ends the whole run worse: docs/method.md)
     depth_init: str = "pytorch"
     max_disp: float = 10.0             # disp = max_disp * sigmoid + min_disp (SfMLearner)
     min_disp: float = 0.01
 
 
 @dataclass
+class StageWeights:
+    """A stage's loss weights, the lambdas of Algorithm 1 by the paper's names. A weight left out (of a
+    file, or of StageWeights(...)) is 0: that term is off in the stage."""
+
+    dvs: float = 0.0   # view synthesis of the target from the sources through depth and motion, L_vs(D)
+    fvs: float = 0.0   # view synthesis through the flow, L_vs(F)
+    ds: float = 0.0    # depth (disparity) smoothness, L_s(D)
+    fs: float = 0.0    # flow smoothness, L_s(F)
+    dc: float = 0.0    # depth consistency, L_dc
+    mc: float = 0.0    # rigid-motion consistency, L_mc
+    fc: float = 0.0    # flow consistency with the rigid flow (where: TrainConfig.fc_region), L_fc
+
+
+@dataclass
+class StereoWeights:
+    """The stereo terms' weights, trained in the depth stages; a file that leaves one out keeps its default
+    below (the default run's)."""
+
+    cvs: float = 4.0   # stereo view synthesis, L_vs(I_c)
+    cs: float = 0.1    # smoothness of the partner's disparity, L_s(I_c)
+    lr: float = 1.0    # left-right disparity consistency, L_lr
+
+
+@dataclass
 class StageConfig:
     name: str
     train: str                          # which networks learn: "depth_motion" or "flow"
-    lambdas: List[float]                # [dvs, fvs, ds, fs, dc, mc, fc] of Algorithm 1
+    # In a file: weights: {dvs: 1, ds: 0.01} (the others 0); on the command line: stages.0.weights.ds=0.01.
+    # A stage saved with a positional lambdas list [dvs, fvs, ds, fs, dc, mc, fc] reads as these.
+    weights: StageWeights
     alpha_s: float
     lr: float
     steps: int
@@ -82,13 +119,16 @@ def algorithm1(steps_depth: int, steps_flow: int, steps_depth_round: int, steps_
     flow stages, default lr_round; the paper's 1, 0.25, 2e-4 and 2e-5)."""
     lr_flow_round = lr_round if lr_flow_round is None else lr_flow_round
     lr_flow = lr if lr_flow is None else lr_flow
-    stages = [StageConfig("1_depth_motion", "depth_motion", [1, 0, ds, 0, 0, 0, 0], 0.0, lr, steps_depth),
-              StageConfig("2_flow", "flow", [0, 1, 0, 1, 0, 0, 0], 0.0, lr_flow, steps_flow)]
+    # Every stage gets its own StageWeights, so that a --set of one stage's weight changes that stage only.
+    stages = [StageConfig("1_depth_motion", "depth_motion", StageWeights(dvs=1.0, ds=ds),
+                          alpha_s=0.0, lr=lr, steps=steps_depth),
+              StageConfig("2_flow", "flow", StageWeights(fvs=1.0, fs=1.0),
+                          alpha_s=0.0, lr=lr_flow, steps=steps_flow)]
     for r in range(1, rounds + 1):
-        stages.append(StageConfig(f"3a_depth_round{r}", "depth_motion", [1, 0, ds, 0, 0.05, mc, 0], 0.01, lr_round,
-                                  steps_depth_round))
-        stages.append(StageConfig(f"3b_flow_round{r}", "flow", [0, 1, 0, 1, 0, 0, fc], 0.01, lr_flow_round,
-                                  steps_flow_round))
+        stages.append(StageConfig(f"3a_depth_round{r}", "depth_motion", StageWeights(dvs=1.0, ds=ds, dc=0.05, mc=mc),
+                                  alpha_s=0.01, lr=lr_round, steps=steps_depth_round))
+        stages.append(StageConfig(f"3b_flow_round{r}", "flow", StageWeights(fvs=1.0, fs=1.0, fc=fc),
+                                  alpha_s=0.01, lr=lr_flow_round, steps=steps_flow_round))
     return stages
 
 
@@ -105,7 +145,7 @@ def synthetic_schedule(steps_depth: int, steps_flow: int, steps_depth_round: int
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
-    # The default run: Algorithm 1 shortened to fit 15 minutes on 2 CPU cores, with measured departures:
+    # The default run: Algorithm 1 shortened to minutes on 2 CPU cores, with measured departures:
     # lambda_ds 0.01, the flow stages at lr 2e-3, lambda_mc 0 in the rounds (docs/method.md, section 6;
     # numbers in docs/results.md).
     stages: List[StageConfig] = field(default_factory=lambda: synthetic_schedule(2200, 2000, 70, 500))
@@ -139,13 +179,15 @@ class TrainConfig:
     # ends only. 200: 10 points inside the default run's stage 1, 9 inside 2_flow, 2 inside each 500-step
     # round.
     curve_every: Optional[int] = 200
-    # [cvs, cs, left-right]: the paper's 4 and 10, but cs scaled with lambda_ds as the synthetic schedule
+    # cvs, cs and lr (left-right): the paper's 4 and 10, but cs scaled with lambda_ds as the synthetic schedule
     # scales it (0.01 for the paper's 1): at 10 DepthNet's right disparity is held a thousand times
-    # smoother than its left one (stereo stage 1, seed 0: abs_rel 0.241 at 10, 0.227 at 0.1).
-    stereo_weights: List[float] = field(default_factory=lambda: [4.0, 0.1, 1.0])
+    # smoother than its left one (stereo stage 1, seed 0: abs_rel 0.241 at 10, 0.227 at 0.1). In a file:
+    # stereo_weights: {cs: 10}; on the command line: stereo_weights.cs=10 (a positional [cvs, cs, lr] in a
+    # saved run reads as these).
+    stereo_weights: StereoWeights = field(default_factory=StereoWeights)
 
 
-PAPER_STEREO_WEIGHTS = (4.0, 10.0, 1.0)   # cvs, cs (the paper's), left-right (unstated in the paper)
+PAPER_STEREO_WEIGHTS = {"cvs": 4.0, "cs": 10.0, "lr": 1.0}   # cvs, cs the paper's; lr unstated in the paper
 
 # The stereo runs' disparity range, the paper's: disp = 0.3 sigmoid (depth beyond 3.3 m). The stereo
 # match of a pixel lies fx * baseline * disp pixels away; with fx = 0.58 W (KITTI's and the synthetic
@@ -182,8 +224,8 @@ def with_stereo(config: TrainConfig) -> TrainConfig:
 
 
 def preset(name: str) -> TrainConfig:
-    """'default' (synthetic, minutes on a CPU), 'synthetic-long' (the same world and networks, about 3x
-    the steps: about 2.5x the default run's time), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
+    """'default' (synthetic, minutes on a CPU), 'synthetic-long' (the same world and networks, more
+    steps in every stage), 'kitti-mono', 'kitti-stereo' (the paper's settings)."""
     if name == "default":
         return TrainConfig()
     if name == "synthetic-long":
@@ -199,10 +241,10 @@ def preset(name: str) -> TrainConfig:
         if stereo:   # the paper's stereo depth stage: l_ds = 1.0, l_dvs = 2.5
             for s in stages:
                 if s.train == "depth_motion":
-                    s.lambdas[0] = 2.5
+                    s.weights.dvs = 2.5
         return TrainConfig(data=data, model=model, stages=stages, reprojection="inside_mean", fc_region="occluded",
-                           flow_scales=None, stereo_weights=list(PAPER_STEREO_WEIGHTS), checkpoint_every=2000,
-                           log_every=50, image_every=1000)
+                           flow_scales=None, stereo_weights=StereoWeights(**PAPER_STEREO_WEIGHTS),
+                           checkpoint_every=2000, log_every=50, image_every=1000)
     raise ValueError(f"unknown preset {name!r}: choose from {', '.join(repr(p) for p in PRESETS)}")
 
 
@@ -231,9 +273,34 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
         elif f.name == "stages":
             if not isinstance(value, list):
                 raise ValueError(f"config: stages must be a list of stages, got {value!r:.60}")
-            value = [_sub(StageConfig, s, f"stages[{k}]") for k, s in enumerate(value)]
+            value = [_stage(s, f"stages[{k}]") for k, s in enumerate(value)]
+        elif f.name == "stereo_weights":
+            value = (_positional(StereoWeights, value, "stereo_weights") if isinstance(value, list)
+                     else _sub(StereoWeights, value, "stereo_weights"))
         kwargs[f.name] = value
     return dataclasses.replace(base, **kwargs)
+
+
+def _stage(value, where):
+    """A StageConfig from its mapping, its weights by name or, as a positional lambdas list, by position."""
+    if isinstance(value, dict):
+        value = dict(value)
+        if "lambdas" in value:
+            if "weights" in value:
+                raise ValueError(f"config: {where} gives both weights and lambdas (the same weights by position)")
+            value["weights"] = _positional(StageWeights, value.pop("lambdas"), f"{where}.lambdas")
+        if "weights" in value:
+            value["weights"] = _sub(StageWeights, value["weights"], f"{where}.weights")
+    return _sub(StageConfig, value, where)
+
+
+def _positional(cls, values, where):
+    """Weights from a list in the order of cls's fields (how saved runs may hold them)."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    if not isinstance(values, list) or len(values) != len(names):
+        raise ValueError(f"config: {where} must be a list of {len(names)} numbers [{', '.join(names)}], "
+                         f"got {values!r:.80}")
+    return cls(*values)
 
 
 def _sub(cls, value, where):
@@ -284,33 +351,62 @@ def differences(a: TrainConfig, b: TrainConfig, selected: Callable[[str], bool] 
     return out
 
 
-def load(path: str) -> TrainConfig:
-    """A YAML (.yaml, .yml) or JSON file; ValueError naming the file when it is not a usable
-    configuration."""
+def load(path: str, base: TrainConfig | None = None) -> TrainConfig:
+    """A YAML (.yaml, .yml) or JSON file, laid over ``base`` where given (its sections merge field by
+    field, a list such as stages replaces the base's whole) or else over the defaults; ValueError
+    naming the file when it is not a usable configuration."""
     with open(path) as f:
         text = f.read()
     try:
         if path.endswith((".yaml", ".yml")):
             import yaml
             try:
-                data = yaml.safe_load(text)
+                data = yaml.load(text, Loader=_yaml_loader())
             except yaml.YAMLError as e:
                 raise ValueError(f"not valid YAML ({e})") from None
-            return from_dict(data or {})
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"not valid JSON ({e})") from None
+            data = data or {}
+        else:
+            try:
+                data = json.loads(text)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"not valid JSON ({e})") from None
+        if base is not None and isinstance(data, dict):
+            data = _merged(to_dict(base), data)
         return from_dict(data)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
 
 
+def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """base with over's keys laid on it: mappings merge key by key, anything else replaces."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def _yaml_loader():
+    """PyYAML's SafeLoader reading floats as YAML 1.2 does: YAML 1.1, PyYAML's, wants a dot and a signed
+    exponent, so it reads the learning rate ``1e-3`` as the string '1e-3'."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                        |[-+]?\.(?:inf|Inf|INF)
+                        |\.(?:nan|NaN|NAN))$""", re.X),
+        list("-+0123456789."))
+    return Loader
+
+
 def save(config: TrainConfig, path: str) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(to_dict(config), f, indent=2)
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(to_dict(config), indent=2))
 
 
 def apply_override(config: TrainConfig, assignment: str) -> TrainConfig:
@@ -334,10 +430,18 @@ def apply_override(config: TrainConfig, assignment: str) -> TrainConfig:
             else:
                 target = target[index]
         elif dataclasses.is_dataclass(target) and part in {f.name for f in dataclasses.fields(target)}:
+            if last and dataclasses.is_dataclass(getattr(target, part)):
+                names = ", ".join(f.name for f in dataclasses.fields(getattr(target, part)))
+                raise ValueError(f"--set {key!r}: set its fields one by one, {key}.<field>=value (the fields: {names})")
             if last:
                 setattr(target, part, value)
             else:
                 target = getattr(target, part)
+        elif isinstance(target, StageConfig) and part == "lambdas":
+            names = ", ".join(f.name for f in dataclasses.fields(StageWeights))
+            stage = ".".join(parts[:depth])
+            raise ValueError(f"--set {key!r}: a stage's loss weights go by name, e.g. {stage}.weights.ds=0.01 "
+                             f"(the names: {names})")
         else:
             close = _close_keys(key, list(flatten(config)))
             hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
@@ -433,21 +537,18 @@ def validate(config: TrainConfig) -> TrainConfig:
             raise ValueError(f"config: model.{name} must be a finite number > 0, got {getattr(m, name)}")
     if not (math.isfinite(m.min_disp) and m.min_disp >= 0):
         raise ValueError(f"config: model.min_disp must be a finite number >= 0, got {m.min_disp}")
-    from .models import FLOW_COSTS, INITS
     if m.flow_cost not in FLOW_COSTS:
         raise ValueError(f"config: model.flow_cost must be one of {FLOW_COSTS}, got {m.flow_cost!r}")
     for key in ("flow_init", "motion_init", "depth_init"):
         if getattr(m, key) not in INITS:
             raise ValueError(f"config: model.{key} must be one of {INITS}, got {getattr(m, key)!r}")
-    from .losses import FC_REGIONS, REPROJECTIONS
     if config.reprojection not in REPROJECTIONS:
         raise ValueError(f"config: reprojection must be one of {REPROJECTIONS}, got {config.reprojection!r}")
     if config.flow_scales is not None and not 1 <= config.flow_scales <= 4:
         raise ValueError(f"config: flow_scales must be null or 1 to 4 (of the flow's 4 scales), "
                          f"got {config.flow_scales}")
-    from .metrics import SEGMENTATION_STATISTICS
-    if config.segmentation_statistic not in SEGMENTATION_STATISTICS:
-        raise ValueError(f"config: segmentation_statistic must be one of {tuple(SEGMENTATION_STATISTICS)}, "
+    if config.segmentation_statistic not in SEGMENTATION_STATISTIC_NAMES:
+        raise ValueError(f"config: segmentation_statistic must be one of {SEGMENTATION_STATISTIC_NAMES}, "
                          f"got {config.segmentation_statistic!r}")
     if config.fc_region not in FC_REGIONS:
         raise ValueError(f"config: fc_region must be one of {FC_REGIONS}, got {config.fc_region!r}")
@@ -458,24 +559,28 @@ def validate(config: TrainConfig) -> TrainConfig:
     names = [s.name for s in config.stages]
     if len(set(names)) != len(names):
         raise ValueError(f"config: stage names must be unique, got {names}")
-    for s in config.stages:
+    for k, s in enumerate(config.stages):
         if s.train not in STAGE_KINDS:
             raise ValueError(f"config: stage {s.name!r}: train must be one of {STAGE_KINDS}, got {s.train!r}")
-        if len(s.lambdas) != 7 or not all(math.isfinite(v) and v >= 0 for v in s.lambdas):
-            raise ValueError(f"config: stage {s.name!r}: lambdas must be 7 finite numbers >= 0 "
-                             f"[dvs, fvs, ds, fs, dc, mc, fc], got {s.lambdas}")
+        _check_weights(s.weights, f"stages.{k}.weights", f" (stage {s.name!r})")
         if not _positive(s.lr):
             raise ValueError(f"config: stage {s.name!r}: learning rate must be > 0 (and finite), got {s.lr}")
         if s.steps < 0 or not (math.isfinite(s.alpha_s) and s.alpha_s >= 0):
             raise ValueError(f"config: stage {s.name!r}: steps and alpha_s must be >= 0, got {s.steps} and {s.alpha_s}")
-    if len(config.stereo_weights) != 3 or not all(math.isfinite(v) and v >= 0 for v in config.stereo_weights):
-        raise ValueError(f"config: stereo_weights must be 3 finite numbers >= 0 [cvs, cs, left-right], "
-                         f"got {config.stereo_weights}")
+    _check_weights(config.stereo_weights, "stereo_weights")
     for name in ("checkpoint_every", "log_every", "image_every", "threads", "eval_batches", "curve_every"):
         value = getattr(config, name)
         if value is not None and value < 1:
             raise ValueError(f"config: {name} must be >= 1, got {value}")
     return config
+
+
+def _check_weights(weights, where, which=""):
+    """Every loss weight a finite number >= 0; the error names the key, e.g. stages.0.weights.ds."""
+    for f in dataclasses.fields(weights):
+        value = getattr(weights, f.name)
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"config: {where}.{f.name}{which} must be a finite number >= 0, got {value}")
 
 
 def _check_footage(d, what):

@@ -8,24 +8,29 @@ and random states and needs weights_only=False).
     python -c "import epc; config, nets = epc.load_weights('my_weights/weights.pt')"
 
 --out is a directory, as in epc.train and epc.predict (created; default RUN); a path ending in .pt
-names the file itself.
+names the file itself. The file keeps the run's calibrated moving-mask rule (its statistic, threshold
+and depth scale), so epc.predict draws the same mask from it as from the run. epc.predict,
+epc.eval --checkpoint and epc.load_networks take a weights.pt (or a folder holding one) wherever they
+take a run.
 """
 import argparse
 import os
 import sys
 from collections.abc import Sequence
 
-from .runs import WEIGHTS, load_run, save_weights
+from .runs import WEIGHTS, read_saved_run, save_weights
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m epc.export", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", metavar="RUN", help="a run directory of epc.train or its checkpoint.pt")
     parser.add_argument("--out", metavar="DIR", help=f"the directory to write {WEIGHTS} into (created; default "
                         "RUN), or a file path ending in .pt")
     args = parser.parse_args(argv)
     try:
-        config, nets = load_run(args.run)
+        run = read_saved_run(args.run)
+        config, nets = run.config, run.modules()
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     out = args.out or (args.run if os.path.isdir(args.run) else os.path.dirname(os.path.abspath(args.run)))
@@ -37,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--out {out}: exists and is not a directory (a weights file is named ending in .pt)")
     else:
         os.makedirs(out, exist_ok=True)
-    path = save_weights(config, nets, out)
+    path = save_weights(config, nets, out, run.mask_rule)
     count = sum(p.numel() for net in nets.values() for p in net.parameters())
     print(f"epc.export: wrote {path} ({count:,} parameters; networks at {config.data.height}x{config.data.width})")
     return 0

@@ -4,6 +4,9 @@ Conventions: T_{t->s} maps points of the target camera to the source camera;
 poses are (B, 4, 4); depths (B, 1, H, W) in metres (or the network's unit);
 intrinsics K (B, 3, 3) in pixels of the image they are used with.
 """
+from collections.abc import Sequence
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -136,3 +139,12 @@ def resize_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         return flow
     up = F.interpolate(flow, size=(H, W), mode="bilinear", align_corners=False)
     return up * torch.tensor([W / w, H / h], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)
+
+
+def chain_poses(steps: Sequence[np.ndarray]) -> np.ndarray:
+    """Camera-to-world poses (N + 1, 4, 4) float64 of N frame-to-frame steps T_{t->t+1}: P_0 = I,
+    P_{t+1} = P_t inv(T_{t->t+1})."""
+    chain = [np.eye(4)]
+    for T in steps:
+        chain.append(chain[-1] @ np.linalg.inv(T))
+    return np.stack(chain)

@@ -72,3 +72,49 @@ def parse_motion(depth_t: torch.Tensor, depth_s: torch.Tensor, flow_ts: torch.Te
     dynamic = visibility * (points_sf - moved_t)
     moving = 1 - torch.exp(-alpha_s * channel_norm(dynamic))
     return ParsedMotion(visibility, moving, moved_t - points_t, dynamic, rigid, projected_depth, sampled_depth)
+
+
+
+def motion_statistics(parsed: ParsedMotion, depth_t: torch.Tensor, flow_ts: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Every per-pixel statistic a moving mask may threshold (epc.metrics.SEGMENTATION_STATISTICS),
+    (B, 1, H, W), from the HMP of (t, t+1) and the inputs it parsed."""
+    motion = channel_norm(parsed.dynamic_motion)
+    residual = channel_norm(flow_ts - parsed.rigid_flow) / channel_norm(parsed.rigid_flow).clamp_min(1.0)
+    return {"motion": motion, "motion_over_depth": motion / depth_t, "flow_residual": parsed.visibility * residual}
+
+
+def motion_statistic(name: str, depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor,
+                     flow_st: torch.Tensor, K: torch.Tensor, T_next: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W) statistic `name` of the HMP of frame t against t+1: depths (B, 1, H, W), flows
+    (B, 2, H, W) t->t+1 and t+1->t, K (B, 3, 3), T_next = T_{t->t+1} (B, 4, 4)."""
+    parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, K, T_next, 0.0)
+    return motion_statistics(parsed, depth_t, flow_ts)[name]
+
+
+@dataclass(frozen=True)
+class MovingMaskRule:
+    """A moving-object mask that needs no ground truth: ``statistic`` (of SEGMENTATION_STATISTICS) of
+    the HMP of (t, t+1) above ``threshold``, the depths and the camera's translation first multiplied
+    by ``scale`` (the network's depth units -> metres: 1 for a metric, stereo-trained depth, the
+    validation worlds' median gt / pred for a mono run). The synthetic evaluation scores its
+    calibrated mask with this rule and epc.predict draws it, so both mark the same pixels."""
+
+    statistic: str
+    threshold: float
+    scale: float = 1.0
+
+    def statistic_map(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """(B, 1, H, W) statistic of motion_statistic's inputs in network units."""
+        return motion_statistic(self.statistic, *scaled_inputs(self.scale, *inputs))
+
+    def mask(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """(B, 1, H, W) bool of motion_statistic's inputs in network units."""
+        return self.statistic_map(*inputs) > self.threshold
+
+
+def scaled_inputs(scale: float, depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor,
+                  flow_st: torch.Tensor, K: torch.Tensor, T_next: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """motion_statistic's inputs with the depths and the translation of T_next multiplied by scale."""
+    T = T_next.clone()
+    T[:, :3, 3] *= scale
+    return depth_t * scale, depth_next * scale, flow_ts, flow_st, K, T

@@ -18,12 +18,14 @@ flow with the rigid flow held fixed.
 """
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from functools import partial
 
 import torch
 import torch.nn.functional as F
 
 import epc_ops
 
+from .config import FC_REGIONS, REPROJECTIONS
 from .geometry import in_view, invert_transform, scale_intrinsics, stereo_transform
 from .hmp import ParsedMotion, parse_motion
 
@@ -167,10 +169,6 @@ def needs_source_depth(weights: LossWeights, with_flow: bool) -> bool:
     return with_flow and any(getattr(weights, n) != 0 for n in SOURCE_DEPTH_TERMS)
 
 
-REPROJECTIONS = ("min", "inside_mean")
-FC_REGIONS = ("occluded", "occluded_or_out_of_view", "all")
-
-
 def flow_consistency_region(visibility: torch.Tensor, rigid_flow: torch.Tensor, region: str) -> torch.Tensor:
     """Where L_fc teaches the flow the rigid flow: "occluded" = 1 - V (the paper; V from the flow's own
     backward splat); "occluded_or_out_of_view" = 1 - V * [p_st inside the source]: the pixels the
@@ -245,6 +243,121 @@ def rigid_view_synthesis_without_flow(image: torch.Tensor, sources: Sequence[tor
     return sum(per_source)
 
 
+def _check_inputs(weights: LossWeights, disp_target, disp_sources, flows_ts, stereo) -> None:
+    """ValueError naming the input that a weighted term needs where it is None."""
+    needs_flow = [n for n in FLOW_TERMS if getattr(weights, n) != 0]
+    if flows_ts is None and needs_flow:
+        raise ValueError(f"snippet_losses: the terms {needs_flow} need flows, but flows_ts is None")
+    if disp_target is None and (needed_networks(weights)[0] or stereo is not None):
+        raise ValueError("snippet_losses: the weighted depth terms need disp_target, got None")
+    if disp_sources is None and needs_source_depth(weights, flows_ts is not None):
+        raise ValueError("snippet_losses: with flows, the dvs, dc and mc terms need disp_sources, got None")
+
+
+@dataclass
+class _Scale:
+    """One scale l of a snippet: the images and K at 1/2^l, and the networks' outputs at that scale."""
+
+    level: int
+    image: torch.Tensor                           # I_t
+    sources: list[torch.Tensor]                   # I_s, per source
+    right: torch.Tensor | None                    # I_t's stereo partner
+    K: torch.Tensor
+    disp: torch.Tensor | None                     # I_t's disparity (a second channel: the partner's)
+    depth: torch.Tensor | None                    # D_t = 1 / disp[:, :1]
+    source_disps: list[torch.Tensor] | None
+    flows_ts: list[torch.Tensor] | None
+    flows_st: list[torch.Tensor] | None
+    visibilities: list[torch.Tensor | None]       # V_t per source, once the flow's photometric terms made it
+
+
+def _scales(target, sources, right, disp_target, disp_sources, flows_ts, flows_st, K, num_scales):
+    """The snippet at each scale, finest first (lazily: a scale's depth is made when its turn comes)."""
+    targets = _pyramid(target, num_scales)
+    source_pyramids = [_pyramid(s, num_scales) for s in sources]
+    rights = _pyramid(right, num_scales) if right is not None else None
+
+    def at(per_source, l):
+        return [maps[l] for maps in per_source] if per_source is not None else None
+
+    for l in range(num_scales):
+        disp = disp_target[l] if disp_target is not None else None
+        yield _Scale(l, targets[l], at(source_pyramids, l), rights[l] if rights is not None else None,
+                     scale_intrinsics(K, 1 / 2 ** l, 1 / 2 ** l), disp, 1 / disp[:, :1] if disp is not None else None,
+                     at(disp_sources, l), at(flows_ts, l), at(flows_st, l), [None] * len(sources))
+
+
+def _flow_photometric_scale_terms(scale: _Scale, weights: LossWeights, flow_scales: int | None
+                                  ) -> dict[str, torch.Tensor]:
+    """L_vs(F) and L_s(F) of one scale, on the finest flow_scales scales only (None: all); keeps each source's
+    V_t on the scale, for L_fc."""
+    if (weights.fvs == 0 and weights.fs == 0) or (flow_scales is not None and scale.level >= flow_scales):
+        return {}
+    fvs, fs, scale.visibilities = flow_photometric_terms(scale.image, scale.sources, scale.flows_ts, scale.flows_st,
+                                                         weights.fvs != 0, weights.fs != 0)
+    return {"fvs": fvs, "fs": 2 ** scale.level * fs}
+
+
+def _flow_consistency(flow_ts: torch.Tensor, rigid_flow: torch.Tensor, visibility: torch.Tensor,
+                      region: str) -> torch.Tensor:
+    """L_fc of one source: |F_{t->s} - rigid flow| over flow_consistency_region, the rigid flow held fixed
+    (L_fc trains the flow only)."""
+    rigid = rigid_flow.detach()
+    return masked_mean(flow_difference(flow_ts, rigid), flow_consistency_region(visibility, rigid, region))
+
+
+def _terms_without_flow(scale: _Scale, poses_ts: Sequence[torch.Tensor], weights: LossWeights,
+                        reprojection: str) -> dict[str, torch.Tensor]:
+    """Stage 1, no flow yet (V = 1, S = 0): L_vs(D), the sources combined as `reprojection` says."""
+    if weights.dvs == 0:
+        return {}
+    with scope("loss.dvs"):
+        return {"dvs": rigid_view_synthesis_without_flow(scale.image, scale.sources, scale.depth, scale.K, poses_ts,
+                                                         reprojection)}
+
+
+def _flow_consistency_terms(scale: _Scale, poses_ts: Sequence[torch.Tensor], weights: LossWeights,
+                            fc_region: str) -> dict[str, torch.Tensor]:
+    """L_fc alone (the rounds' flow stages): it needs only V and the rigid flow of the target's depth, held
+    fixed; no HMP, no source depth. (weights: the regimes' common signature.)"""
+    fc = scale.image.new_zeros(())
+    for F_ts, F_st, V_t, T in zip(scale.flows_ts, scale.flows_st, scale.visibilities, poses_ts, strict=True):
+        with scope("loss.consistency"):
+            with torch.no_grad():
+                rigid, _ = epc_ops.rigid_flow(scale.depth, scale.K, T)
+            V_t = epc_ops.visibility(F_st) if V_t is None else V_t
+            fc = fc + _flow_consistency(F_ts, rigid, V_t, fc_region)
+    return {"fc": fc}
+
+
+def _hmp_terms(scale: _Scale, poses_ts: Sequence[torch.Tensor], weights: LossWeights, alpha_s: float,
+               fc_region: str) -> dict[str, torch.Tensor]:
+    """Where a term reads the sources' depth (the rounds' depth stages): per source, the HMP parses the flow
+    into the rigid flow and the moving mask S. The depth-side terms (L_vs(D), L_dc, L_mc) see the flow as
+    fixed; the flow-side term L_fc sees the rigid flow as fixed."""
+    zero = scale.image.new_zeros(())
+    terms = {"dvs": zero, "dc": zero, "mc": zero, "fc": zero}
+    for s, I_s in enumerate(scale.sources):
+        F_ts, F_st = scale.flows_ts[s], scale.flows_st[s]
+        depth_s = 1 / scale.source_disps[s][:, :1]
+        with scope("hmp"):
+            parsed = parse_motion(scale.depth, depth_s, F_ts.detach(), F_st.detach(), scale.K, poses_ts[s], alpha_s)
+            rigid_mask = parsed.visibility * (1 - parsed.moving_mask.detach())
+        with scope("loss.dvs"):
+            if weights.dvs != 0:
+                # V_d = V (1 - S), and only where the rigid match falls inside the source (as in stage 1).
+                synthesized, inside = epc_ops.warp(I_s, parsed.rigid_flow)
+                terms["dvs"] = terms["dvs"] + view_synthesis_loss(scale.image, synthesized, rigid_mask * inside)
+        with scope("loss.consistency"):
+            if weights.dc != 0:
+                terms["dc"] = terms["dc"] + depth_consistency(parsed, rigid_mask)
+            if weights.mc != 0:
+                terms["mc"] = terms["mc"] + masked_mean(flow_difference(F_ts.detach(), parsed.rigid_flow), rigid_mask)
+            if weights.fc != 0:
+                terms["fc"] = terms["fc"] + _flow_consistency(F_ts, parsed.rigid_flow, parsed.visibility, fc_region)
+    return terms
+
+
 def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
                    disp_target: Sequence[torch.Tensor] | None,
                    disp_sources: Sequence[Sequence[torch.Tensor]] | None,
@@ -282,84 +395,33 @@ def snippet_losses(target: torch.Tensor, sources: Sequence[torch.Tensor],
         Terms whose weight is 0 are not computed (reported as 0).
     """
     num_scales = len(disp_target) if disp_target is not None else len(flows_ts[0])
-    needs_flow = [n for n in FLOW_TERMS if getattr(weights, n) != 0]
-    if flows_ts is None and needs_flow:
-        raise ValueError(f"snippet_losses: the terms {needs_flow} need flows, but flows_ts is None")
+    _check_inputs(weights, disp_target, disp_sources, flows_ts, stereo)
+    # The regime: the terms each scale adds to L_s(D), the flow's photometric terms and the stereo terms.
+    if flows_ts is None:                                  # stage 1
+        regime = partial(_terms_without_flow, reprojection=reprojection)
+    elif needs_source_depth(weights, with_flow=True):     # the full HMP (the rounds' depth stages)
+        regime = partial(_hmp_terms, alpha_s=alpha_s, fc_region=fc_region)
+    elif weights.fc != 0:                                 # L_fc alone (the rounds' flow stages)
+        regime = partial(_flow_consistency_terms, fc_region=fc_region)
+    else:                                                 # none (stage 2)
+        regime = None
     zero = target.new_zeros(())
     sums = {f.name: zero for f in fields(LossTerms)}
     total = zero
-    need = {name: getattr(weights, name) != 0 for name in sums}
-    need_depth = needed_networks(weights)[0]
-    if disp_target is None and (need_depth or stereo is not None):
-        raise ValueError("snippet_losses: the weighted depth terms need disp_target, got None")
-    full_hmp = needs_source_depth(weights, flows_ts is not None)
-    if disp_sources is None and full_hmp:
-        raise ValueError("snippet_losses: with flows, the dvs, dc and mc terms need disp_sources, got None")
-    targets = _pyramid(target, num_scales)
-    source_pyramids = [_pyramid(s, num_scales) for s in sources]
-    right_pyramid = _pyramid(stereo[0], num_scales) if stereo is not None else None
-    for l in range(num_scales):
-        K_l = scale_intrinsics(K, 1 / 2 ** l, 1 / 2 ** l)
-        I_t = targets[l]
-        terms = {name: zero for name in sums}
-        depth_t = 1 / disp_target[l][:, :1] if disp_target is not None else None
-        if need["ds"]:
+    right = stereo[0] if stereo is not None else None
+    for scale in _scales(target, sources, right, disp_target, disp_sources, flows_ts, flows_st, K, num_scales):
+        terms = dict.fromkeys(sums, zero)
+        if weights.ds != 0:
             with scope("loss.ds"):
-                terms["ds"] = 2 ** l * disparity_smoothness(disp_target[l][:, :1], I_t)
-        if flows_ts is None:
-            # No flow yet (stage 1): V = 1 and S = 0, the sources combined as `reprojection` says.
-            if need["dvs"]:
-                with scope("loss.dvs"):
-                    terms["dvs"] = rigid_view_synthesis_without_flow(I_t, [p[l] for p in source_pyramids], depth_t,
-                                                                     K_l, poses_ts, reprojection)
-        else:
-            visibilities = [None] * len(sources)   # the target's visibility in each source, once computed
-            if (need["fvs"] or need["fs"]) and (flow_scales is None or l < flow_scales):
-                fvs, fs, visibilities = flow_photometric_terms(I_t, [p[l] for p in source_pyramids],
-                                                               [f[l] for f in flows_ts], [f[l] for f in flows_st],
-                                                               need["fvs"], need["fs"])
-                terms["fvs"], terms["fs"] = fvs, 2 ** l * fs
-            for s, I_s_pyr in enumerate(source_pyramids):
-                I_s = I_s_pyr[l]
-                F_ts, F_st = flows_ts[s][l], flows_st[s][l]
-                V_t = visibilities[s]
-                if not need_depth:
-                    continue
-                if not full_hmp:
-                    # L_fc alone (stage 3b) needs only the rigid flow, held fixed, and V: no HMP.
-                    if need["fc"]:
-                        with scope("loss.consistency"):
-                            with torch.no_grad():
-                                rigid, _ = epc_ops.rigid_flow(depth_t, K_l, poses_ts[s])
-                            V_t = epc_ops.visibility(F_st) if V_t is None else V_t
-                            terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, rigid),
-                                                                    flow_consistency_region(V_t, rigid, fc_region))
-                    continue
-                depth_s = 1 / disp_sources[s][l][:, :1]
-                # Depth-side terms see the flow as fixed; the flow-side term sees the rigid flow as fixed.
-                with scope("hmp"):
-                    parsed = parse_motion(depth_t, depth_s, F_ts.detach(), F_st.detach(), K_l, poses_ts[s], alpha_s)
-                    rigid_mask = parsed.visibility * (1 - parsed.moving_mask.detach())
-                with scope("loss.dvs"):
-                    if need["dvs"]:
-                        # V_d = V (1 - S), and only where the rigid match falls inside the source (as in stage 1).
-                        synthesized, inside = epc_ops.warp(I_s, parsed.rigid_flow)
-                        terms["dvs"] = terms["dvs"] + view_synthesis_loss(I_t, synthesized, rigid_mask * inside)
-                with scope("loss.consistency"):
-                    if need["dc"]:
-                        terms["dc"] = terms["dc"] + depth_consistency(parsed, rigid_mask)
-                    if need["mc"]:
-                        terms["mc"] = terms["mc"] + masked_mean(flow_difference(F_ts.detach(), parsed.rigid_flow),
-                                                                rigid_mask)
-                    if need["fc"]:
-                        rigid = parsed.rigid_flow.detach()
-                        terms["fc"] = terms["fc"] + masked_mean(flow_difference(F_ts, rigid), flow_consistency_region(
-                            parsed.visibility, rigid, fc_region))
-        if stereo is not None and (need["cvs"] or need["cs"] or need["lr"]):
+                terms["ds"] = 2 ** scale.level * disparity_smoothness(scale.disp[:, :1], scale.image)
+        if scale.flows_ts is not None:
+            terms.update(_flow_photometric_scale_terms(scale, weights, flow_scales))
+        if regime is not None:
+            terms.update(regime(scale, poses_ts, weights))
+        if stereo is not None and (weights.cvs != 0 or weights.cs != 0 or weights.lr != 0):
             with scope("loss.stereo"):
-                for name, value in stereo_terms(I_t, right_pyramid[l], disp_target[l], K_l, stereo[1]).items():
-                    terms[name] = value
-        for name, value in terms.items():
+                terms.update(stereo_terms(scale.image, scale.right, scale.disp, scale.K, stereo[1]))
+        for name, value in terms.items():   # LossTerms' order, scale by scale
             sums[name] = sums[name] + value
             total = total + getattr(weights, name) * value
     return total, LossTerms(**sums)

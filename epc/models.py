@@ -16,6 +16,7 @@ import torch.nn.functional as F
 
 import epc_ops
 
+from .config import FLOW_COSTS, INITS
 from .geometry import resize_flow
 
 INPUT_MULTIPLE = 8
@@ -53,9 +54,6 @@ class ConvBlock(nn.Sequential):
             layers.append(nn.BatchNorm2d(cout))
         layers.append(activation if activation is not None else nn.ReLU(inplace=True))
         super().__init__(*layers)
-
-
-INITS = ("he", "pytorch")   # the networks' initialisations
 
 
 def he_init(net: nn.Module, negative_slope: float = 0.0) -> None:
@@ -217,9 +215,6 @@ class FlowDecoder(nn.Module):
         for layer in self.layers[2:]:
             a, b = b, layer(torch.cat([a, b], 1))
         return self.flow(torch.cat([a, b], 1)), b
-
-
-FLOW_COSTS = ("dot", "cosine")
 
 
 def unit_features(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:

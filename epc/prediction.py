@@ -1,22 +1,26 @@
 """Prediction on a sequence of frames: depth, flow, visibility, the moving-object mask and the
 camera trajectory of every frame, written as pictures and arrays (``python -m epc.predict`` is the
 command line; its help describes the outputs)."""
+import json
 import math
 import os
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
-from torch import nn
 
-from .data import io
-from .data.base import resize_image
-from .data.other import IMAGE_EXTENSIONS, intrinsics_from_fov
-from .geometry import resize_flow, scale_intrinsics
-from .hmp import parse_motion
+from . import config as cfg
+from .data import io, synthetic
+from .data.base import DEFAULT_FOV_DEG, intrinsics_from_fov, resize_image, to_chw
+from .data.footage import IMAGE_EXTENSIONS
+from .geometry import chain_poses, resize_flow, scale_intrinsics
+from .hmp import MovingMaskRule, parse_motion
+from .metrics import KITTI_MOVING_THRESHOLD, SEGMENTATION_STATISTICS
 from .progress import ProgressBar
-from .runs import Networks, resize_map
+from .runs import Networks, SavedRun, resize_map
 from .visualize import colorize_depth, flow_to_color, overlay_mask
 
 
@@ -46,7 +50,7 @@ class FrameSource:
 
     def __init__(self, path: str, stride: int = 1, max_frames: int | None = None) -> None:
         self.path, self.video, self.stride, self.max_frames = path, None, stride, max_frames
-        self.shortfall = None
+        self.shortfall = self.fps = None
         if os.path.isdir(path):
             files = sorted(f for f in os.listdir(path) if os.path.splitext(f)[1].lower() in FRAME_EXTENSIONS
                            and os.path.isfile(os.path.join(path, f)))
@@ -73,6 +77,7 @@ class FrameSource:
                 raise InputError(f"{path}: cannot be read as an image or opened as a video (cv2.VideoCapture)")
             self.video, self.kind = cap, "video"
             self.header_count = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0) or None
+            self.fps = float(cap.get(cv2.CAP_PROP_FPS)) / stride or None
             self.total = self.header_count and -(-self.header_count // stride)
             if self.total and max_frames:
                 self.total = min(self.total, max_frames)
@@ -166,63 +171,144 @@ def draw_trajectory(poses: np.ndarray, path: str, size: int = 512, margin: int =
         raise OSError(f"{path}: cv2.imwrite failed")
 
 
+def run_intrinsics(config: cfg.TrainConfig, width: int, height: int) -> tuple[np.ndarray, str]:
+    """(K (3, 3) float64 at an input of width x height, where it comes from) by the run's data
+    configuration: data.intrinsics, else data.fov_deg, else the KITTI-like camera of the synthetic
+    world and of KITTI (fx = 0.58 W, fy = 1.92 H, centred), else DEFAULT_FOV_DEG."""
+    d = config.data
+    if d.intrinsics is not None:
+        fx, fy, cx, cy = d.intrinsics
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64), "the run's data.intrinsics"
+    if d.fov_deg is not None:
+        return intrinsics_from_fov(width, height, d.fov_deg), f"the run's data.fov_deg ({d.fov_deg:g} degrees)"
+    if d.source in ("synthetic", "kitti"):
+        return synthetic.intrinsics(height, width).double().numpy(), "the KITTI-like camera of the run's data"
+    return intrinsics_from_fov(width, height, DEFAULT_FOV_DEG), f"a {DEFAULT_FOV_DEG:g}-degree field of view"
+
+
+def fallback_mask_rule(config: cfg.TrainConfig) -> tuple[MovingMaskRule, str]:
+    """The mask of a run without a calibrated rule (no validation worlds: KITTI, own footage; or a
+    checkpoint inside a stage): the paper's ||M_d|| > 3, in metres for stereo-trained depth, in the
+    network's depth units otherwise (an unknown scale: set --moving-threshold)."""
+    rule = MovingMaskRule("motion", KITTI_MOVING_THRESHOLD, 1.0)
+    if config.data.stereo:
+        return rule, "the paper's threshold (metric depth of a stereo run; not calibrated)"
+    return rule, "the paper's threshold in the network's depth units (mono run, not calibrated: set --moving-threshold)"
+
+
+def choose_mask_rule(run: SavedRun, threshold: float | None = None) -> tuple[MovingMaskRule, str]:
+    """(the moving mask's rule, where it comes from): the run's calibrated rule, else
+    fallback_mask_rule; a given threshold replaces the rule's (in its statistic's unit)."""
+    rule, source = (run.mask_rule, "calibrated on the run's validation worlds") if run.mask_rule else \
+        fallback_mask_rule(run.config)
+    if threshold is not None:
+        rule, source = MovingMaskRule(rule.statistic, threshold, rule.scale), "--moving-threshold"
+    return rule, source
+
+
+@dataclass
+class PredictOutputs:
+    """What epc.predict writes beside the per-task files: summary pictures, a video of them (path,
+    frames per second) and point clouds."""
+
+    summary: bool = True
+    video: str | None = None
+    fps: float = 10.0
+    ply: bool = False
+
+
+SUMMARY_PANEL_WIDTH = 480   # px: wider inputs are shown smaller in the summary pictures
+
+
 class Predictor:
     """Runs the networks frame by frame over a sliding window of three frames, so memory does
-    not grow with the length of a video."""
+    not grow with the length of a video. The pose of frame t against t+1 comes from MotionNet on
+    (t, t-1, t+1); the first frame's from the triplet (1, 0, 2), as inv(T_{1->0}), as the
+    evaluation chains it (Networks.trajectory); a 2-frame input uses the triplet (0, 0, 1)."""
 
-    def __init__(self, nets: Mapping[str, nn.Module], net_size: Sequence[int], device: str | torch.device,
-                 K_input: np.ndarray | None, fov: float, alpha_s: float, moving_threshold: float,
-                 out_dir: str) -> None:
-        self.nets = Networks(nets, net_size, device)   # the same network runner as epc.eval --checkpoint
-        self.net_size, self.device = net_size, device
-        self.K_input, self.fov = K_input, fov
-        self.alpha_s, self.threshold, self.out = alpha_s, moving_threshold, out_dir
+    def __init__(self, nets: Networks, K_input: np.ndarray | None, mask_rule: MovingMaskRule, alpha_s: float,
+                 out_dir: str, outputs: PredictOutputs | None = None, depth_scale: float | None = None) -> None:
+        self.nets, self.net_size = nets, nets.size
+        self.K_input, self.rule, self.alpha_s, self.out = K_input, mask_rule, alpha_s, out_dir
+        self.outputs, self.depth_scale = outputs or PredictOutputs(), depth_scale
         self.input_size = self.K_net = None
-        self.counts = {"depth": 0, "flow": 0, "visibility": 0, "moving": 0}
+        self.depth_top = self.flow_top = None   # colour scales, fixed by the first frame / pair
+        self.video = None
+        self.counts = {"depth": 0, "flow": 0, "visibility": 0, "moving": 0, "summary": 0, "ply": 0, "video": 0}
         self.steps = []   # T_{t -> t+1}, (4, 4) float64
 
     def tensor(self, rgb: np.ndarray, name: str) -> torch.Tensor:
         if self.input_size is None:
             self.input_size = rgb.shape[:2]
             H, W = self.input_size
-            K = self.K_input if self.K_input is not None else intrinsics_from_fov(W, H, self.fov)
+            K = self.K_input if self.K_input is not None else intrinsics_from_fov(W, H, DEFAULT_FOV_DEG)
+            self.K_input = K
             h, w = self.net_size
             self.K_net = scale_intrinsics(torch.from_numpy(K).float()[None], w / W, h / H)
         elif rgb.shape[:2] != self.input_size:
             raise InputError(f"{name}: frame is {rgb.shape[1]}x{rgb.shape[0]} (WxH), the first frame "
                              f"{self.input_size[1]}x{self.input_size[0]}; all frames must have one size")
-        small = resize_image(rgb, *self.net_size)
-        return torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1)))[None].to(self.device)
+        return to_chw(resize_image(rgb, *self.net_size))[None].to(self.nets.device)
 
-    def write_depth(self, name: str, depth: torch.Tensor) -> None:
+    def path(self, folder: str, name: str) -> str:
+        os.makedirs(os.path.join(self.out, folder), exist_ok=True)
+        return os.path.join(self.out, folder, name)
+
+    def write_depth(self, name: str, rgb: np.ndarray, depth: torch.Tensor) -> np.ndarray:
+        """Writes depth/<name>.npy and .png (and ply/<name>.ply); returns the depth at the input size."""
         full = resize_map(depth, self.input_size).astype(np.float32)
-        np.save(os.path.join(self.out, "depth", f"{name}.npy"), full)
-        write_rgb(os.path.join(self.out, "depth", f"{name}.png"), colorize_depth(full))
+        if self.depth_top is None:
+            self.depth_top = float(np.percentile(1.0 / np.maximum(full, 1e-6), 95))
+        np.save(self.path("depth", f"{name}.npy"), full)
+        write_rgb(self.path("depth", f"{name}.png"), colorize_depth(full, 1.0 / self.depth_top))
         self.counts["depth"] += 1
+        if self.outputs.ply:
+            write_point_cloud(self.path("ply", f"{name}.ply"), full * (self.depth_scale or 1.0), self.K_input, rgb)
+            self.counts["ply"] += 1
+        return full
 
-    def pair(self, name: str, x_prev: torch.Tensor, x_t: torch.Tensor, x_next: torch.Tensor, depth_t: torch.Tensor,
-             depth_next: torch.Tensor, rgb: np.ndarray) -> None:
-        """Flow t -> t+1, the pose T_{t->t+1} and the HMP of frame t against t+1."""
+    def pair(self, name: str, x_t: torch.Tensor, x_next: torch.Tensor, depth_t: torch.Tensor,
+             depth_next: torch.Tensor, rgb: np.ndarray, depth_full: np.ndarray, T: torch.Tensor) -> None:
+        """Flow t -> t+1 and the HMP of frame t against t+1, T = T_{t->t+1} (1, 4, 4) float64."""
         flow_ts, flow_st = self.nets.flows(x_t, x_next)
-        T = self.nets.poses(x_t, x_prev, x_next)[:, 1]
         self.steps.append(T[0].numpy())
         parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, self.K_net, T.float(), self.alpha_s)
+        moving = self.rule.mask(depth_t, depth_next, flow_ts, flow_st, self.K_net, T.float())[0, 0].numpy()
         H, W = self.input_size
         flow = resize_flow(flow_ts, (H, W))[0].permute(1, 2, 0).numpy().astype(np.float32)
-        np.save(os.path.join(self.out, "flow", name + ".npy"), flow)
-        write_rgb(os.path.join(self.out, "flow", name + ".png"), flow_to_color(flow))
-        io.write_kitti_flow_png(os.path.join(self.out, "flow", name + "_kitti.png"), flow)
+        if self.flow_top is None:
+            self.flow_top = max(float(np.percentile(np.linalg.norm(flow, axis=2), 99)), 1.0)
+        np.save(self.path("flow", name + ".npy"), flow)
+        flow_png = flow_to_color(flow, self.flow_top)
+        write_rgb(self.path("flow", name + ".png"), flow_png)
+        io.write_kitti_flow_png(self.path("flow", name + "_kitti.png"), flow)
         image = np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
-        V = resize_map(parsed.visibility, (H, W))
+        occluded = overlay_mask(image, 1 - np.clip(resize_map(parsed.visibility, (H, W)), 0, 1), OCCLUDED_COLOUR, 0.6)
+        write_rgb(self.path("visibility", name + ".png"), occluded)
         S = resize_map(parsed.moving_mask, (H, W))
-        moving = resize_map(parsed.moving(self.threshold), (H, W))
-        write_rgb(os.path.join(self.out, "visibility", name + ".png"),
-                  overlay_mask(image, 1 - np.clip(V, 0, 1), OCCLUDED_COLOUR, alpha=0.6))
-        write_rgb(os.path.join(self.out, "moving", name + ".png"), overlay_mask(image, S, MOVING_COLOUR, alpha=0.6))
-        write_rgb(os.path.join(self.out, "moving", name + "_mask.png"),
-                  overlay_mask(image, (moving > 0.5).astype(np.float64), MOVING_COLOUR, alpha=0.6))
+        write_rgb(self.path("moving", name + ".png"), overlay_mask(image, S, MOVING_COLOUR, alpha=0.6))
+        mask = cv2.resize(moving.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+        np.save(self.path("moving", name + "_mask.npy"), mask)
+        marked = overlay_mask(image, mask.astype(np.float64), MOVING_COLOUR, alpha=0.6)
+        write_rgb(self.path("moving", name + "_mask.png"), marked)
         for key in ("flow", "visibility", "moving"):
             self.counts[key] += 1
+        if self.outputs.summary or self.outputs.video:
+            depth_png = colorize_depth(depth_full, 1.0 / self.depth_top)
+            self.summary(name, [(image, "image"), (depth_png, "depth"), (flow_png, "flow"),
+                                (occluded, "occluded (1 - V)"), (marked, "moving")])
+
+    def summary(self, name: str, panels: Sequence[tuple[np.ndarray, str]]) -> None:
+        """summary/<name>.png: the panels side by side, each labelled; also the video's next frame."""
+        picture = summary_picture(panels)
+        if self.outputs.summary:
+            write_rgb(self.path("summary", name + ".png"), picture)
+            self.counts["summary"] += 1
+        if self.outputs.video:
+            if self.video is None:
+                self.video = open_video(self.outputs.video, self.outputs.fps, picture.shape[:2])
+            self.video.write(np.ascontiguousarray(picture[..., ::-1]))
+            self.counts["video"] += 1
 
     @torch.no_grad()
     def run(self, frames: Iterable[tuple[str, str, np.ndarray]], total: int | None = None,
@@ -230,34 +316,134 @@ class Predictor:
         """frames: iterable of (name, stem, float32 (H, W, 3) RGB); returns (frame count, poses or None).
         Ctrl-C (KeyboardInterrupt) stops after what is written (``interrupted`` is then True): the
         trajectory of the frames done is still written."""
-        os.makedirs(os.path.join(self.out, "depth"), exist_ok=True)
+        os.makedirs(self.out, exist_ok=True)
         bar = ProgressBar("epc.predict", total, "frames", progress and (total or 2) > 1)
-        prev = cur = None   # (stem, rgb, network input, depth)
+        window = []   # the last three frames: (stem, rgb, network input, depth, depth at the input size)
         self.stems, self.interrupted = [], False
         try:
             for name, stem, rgb in frames:
                 x = self.tensor(rgb, name)
-                frame = (stem, rgb, x, self.nets.depth(x))
-                self.write_depth(stem, frame[3])
+                depth = self.nets.depth(x)
+                window = (window + [(stem, rgb, x, depth, self.write_depth(stem, rgb, depth))])[-3:]
                 self.stems.append(stem)
-                if cur is not None:
-                    if len(self.stems) == 2:
-                        for d in ("flow", "visibility", "moving"):
-                            os.makedirs(os.path.join(self.out, d), exist_ok=True)
-                    x_prev = prev[2] if prev is not None else cur[2]   # frame 0: itself as its previous
-                    self.pair(cur[0], x_prev, cur[2], x, cur[3], frame[3], cur[1])
-                prev, cur = cur, frame
+                self.pairs_of(window, len(self.stems))
                 bar.update(len(self.stems))
+            if len(self.stems) == 2:   # no third frame: frame 0 stands in for its own previous one
+                self.pair_of(window[0], window[1], self.nets.poses(window[0][2], window[0][2], window[1][2])[:, 1])
         except KeyboardInterrupt:
             self.interrupted = True
         finally:
             bar.close()
-        n, poses = len(self.stems), None
+            if self.video is not None:
+                self.video.release()
+        poses = None
         if self.steps:   # one pose per frame whose step to the next is done, and the last one's
-            chain = [np.eye(4)]
-            for T in self.steps:
-                chain.append(chain[-1] @ np.linalg.inv(T))
-            poses = np.stack(chain)
+            poses = chain_poses(self.steps)
             io.write_kitti_poses(os.path.join(self.out, "trajectory.txt"), poses)
             draw_trajectory(poses, os.path.join(self.out, "trajectory.png"))
-        return n, poses
+        return len(self.stems), poses
+
+    def pairs_of(self, window: Sequence[tuple], count: int) -> None:
+        """The pairs that the frame just read completes: at the third frame the first two frames'
+        (one MotionNet call on (1, 0, 2)), then each new frame's predecessor's."""
+        if count < 3:
+            return
+        prev, cur, nxt = window
+        T = self.nets.poses(cur[2], prev[2], nxt[2])
+        if count == 3:
+            self.pair_of(prev, cur, torch.linalg.inv(T[:, 0]))
+        self.pair_of(cur, nxt, T[:, 1])
+
+    def pair_of(self, frame: tuple, nxt: tuple, T: torch.Tensor) -> None:
+        stem, rgb, x, depth, depth_full = frame
+        self.pair(stem, x, nxt[2], depth, nxt[3], rgb, depth_full, T)
+
+    def write_meta(self, more: dict[str, Any]) -> None:
+        """meta.json: meta() and the caller's entries (where the checkpoint, intrinsics and rule come from)."""
+        with open(os.path.join(self.out, "meta.json"), "w") as f:
+            json.dump({**self.meta(), **more}, f, indent=2)
+
+    def meta(self) -> dict[str, Any]:
+        """What a user needs to read the outputs (sizes, intrinsics, the mask's rule, the depth's scale)."""
+        rule = self.rule
+        return {"input_size": list(self.input_size or ()), "network_size": list(self.net_size),
+                "intrinsics": np.asarray(self.K_input).tolist() if self.K_input is not None else None,
+                "depth_scale": self.depth_scale,
+                "depth_unit": "metres after multiplying by depth_scale" if self.depth_scale else "the network's units",
+                "moving_mask": {"statistic": rule.statistic, "meaning": SEGMENTATION_STATISTICS[rule.statistic],
+                                "threshold": rule.threshold, "scale": rule.scale},
+                "frames": list(getattr(self, "stems", [])), "counts": dict(self.counts)}
+
+
+def print_report(predictor: Predictor, input_path: str, kind: str, video: str | None, rule_source: str,
+                 K_source: str) -> None:
+    """epc.predict's closing lines: what was written where, the mask's rule and the intrinsics."""
+    c, rule, n = predictor.counts, predictor.rule, len(predictor.stems)
+    H, W = predictor.input_size
+    h, w = predictor.net_size
+    print(f"epc.predict: {n} frame(s) of {W}x{H} from {input_path} ({kind}), network size {h}x{w}")
+    print(f"  intrinsics   fx {predictor.K_input[0][0]:.1f}, fy {predictor.K_input[1][1]:.1f} ({K_source})")
+    print(f"  depth/       {c['depth']} colour-mapped depth PNG(s) + {c['depth']} float32 .npy"
+          + (f"; ply/ {c['ply']} point cloud(s)" if c["ply"] else ""))
+    if n >= 2:
+        print(f"  flow/        {c['flow']} flow(s) t->t+1: colour-wheel PNG, KITTI PNG (*_kitti.png), float32 .npy")
+        print(f"  visibility/  {c['visibility']} overlay(s) of the occluded pixels (1 - V)")
+        print(f"  moving/      {c['moving']} overlay(s) of S and {c['moving']} binary masks (*_mask.png, *_mask.npy): "
+              f"{SEGMENTATION_STATISTICS[rule.statistic]} > {rule.threshold:.4g}, depth x {rule.scale:.4g} "
+              f"({rule_source})")
+        if c["summary"]:
+            print(f"  summary/     {c['summary']} picture(s): image, depth, flow, occlusion, moving mask")
+        if c["video"]:
+            print(f"  {video}: {c['video']} frame(s) at {predictor.outputs.fps:g} fps")
+        print(f"  trajectory.txt ({len(predictor.steps) + 1} camera-to-world poses, KITTI format) and trajectory.png")
+    else:
+        print("  single image: depth only (flow, visibility, moving mask and trajectory need 2+ frames)")
+    print("  meta.json    sizes, intrinsics, depth scale, the moving mask's rule")
+    print(f"written to {os.path.abspath(predictor.out)}")
+
+
+def summary_picture(panels: Sequence[tuple[np.ndarray, str]]) -> np.ndarray:
+    """(H', sum of widths, 3) uint8: RGB panels of one size side by side, each at most
+    SUMMARY_PANEL_WIDTH wide, a label in its top-left corner."""
+    h, w = panels[0][0].shape[:2]
+    if w > SUMMARY_PANEL_WIDTH:
+        h, w = max(1, round(h * SUMMARY_PANEL_WIDTH / w)), SUMMARY_PANEL_WIDTH
+    out = []
+    for image, label in panels:
+        panel = np.ascontiguousarray(cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+                                     if image.shape[:2] != (h, w) else image.copy())
+        cv2.putText(panel, label, (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        out.append(panel)
+    return np.concatenate(out, axis=1)
+
+
+def open_video(path: str, fps: float, size: Sequence[int]) -> cv2.VideoWriter:
+    """An MPEG-4 (mp4v) writer of frames of size (H, W); OSError naming the file if it cannot open."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (int(size[1]), int(size[0])))
+    if not writer.isOpened():
+        raise OSError(f"{path}: cv2.VideoWriter cannot write an mp4v video there")
+    return writer
+
+
+def write_point_cloud(path: str, depth: np.ndarray, K: np.ndarray, rgb: np.ndarray) -> None:
+    """Binary little-endian PLY of every pixel's camera point D(p) K^-1 (u, v, 1) (x right, y down,
+    z forward, the depth's units) with the pixel's colour."""
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    K_inv = np.linalg.inv(np.asarray(K, np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ K_inv.T
+    points = (rays * depth[..., None]).reshape(-1, 3)
+    vertex = np.empty(H * W, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                    ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for k, axis in enumerate("xyz"):
+        vertex[axis] = points[:, k]
+    colour = np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8).reshape(-1, 3)
+    for k, channel in enumerate(("red", "green", "blue")):
+        vertex[channel] = colour[:, k]
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {H * W}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(vertex.tobytes())

@@ -11,20 +11,25 @@ Checkpoints are written atomically (a temporary file, then a rename): a killed r
 good one. A checkpoint holds the whole configuration; :func:`load_checkpoint` refuses one whose
 network shapes or stage list differ from the run that resumes it.
 """
+import dataclasses
 import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import Dataset
 
 from . import config as cfg
-from .data.base import resize_image
+from .atomic import atomic_write
+from .data.base import resize_image, to_chw
 from .data.synthetic import SyntheticSnippets
-from .geometry import pose_vec_to_mat, resize_flow
+from .geometry import chain_poses, pose_vec_to_mat, resize_flow, scale_intrinsics
+from .hmp import MovingMaskRule
 from .models import INPUT_MULTIPLE, DepthNet, MotionNet, OptFlowNet
 
 
@@ -53,7 +58,7 @@ def build_datasets(config: cfg.TrainConfig) -> tuple[Dataset, Dataset | None]:
         return (SyntheticSnippets("train", d.train_sequences, **_synthetic_options(d)),
                 SyntheticSnippets("test", d.test_sequences, **_synthetic_options(d)))
     if d.source in ("video", "frames"):   # one's own footage: the held-out part is its last frames
-        from .data.other import footage_snippets
+        from .data.footage import footage_snippets
         return footage_snippets(d.root, d.source, d.height, d.width, d.intrinsics, d.fov_deg, d.held_out_fraction)
     from .data.kitti import kitti_training_snippets   # real data: no held-out synthetic evaluation
     return kitti_training_snippets(d.root, d.height, d.width, split=d.split, split_file=d.split_file,
@@ -77,11 +82,7 @@ def _synthetic_options(d: cfg.DataConfig) -> dict[str, Any]:
 
 def save_checkpoint(path: str, state: Mapping[str, Any]) -> None:
     """Atomic: a kill during the write leaves the previous checkpoint intact."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(state, tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: torch.save(state, f), durable=True)
 
 
 class CheckpointError(ValueError):
@@ -100,15 +101,15 @@ def _unreadable(path, error):
     return f"{type(error).__name__}: {first}"
 
 
-# What the networks were before model.flow_cost and the *_init settings existed, whatever today's defaults.
-LEGACY_MODEL_SETTINGS = {"flow_cost": "dot", "flow_init": "pytorch", "motion_init": "pytorch", "depth_init": "pytorch"}
+# What a saved configuration without model.flow_cost and the *_init settings trained with, whatever the defaults.
+UNSET_MODEL_SETTINGS = {"flow_cost": "dot", "flow_init": "pytorch", "motion_init": "pytorch", "depth_init": "pytorch"}
 
 
 def saved_config(data: dict[str, Any]) -> cfg.TrainConfig:
-    """The TrainConfig of a saved run; a run saved before a setting of LEGACY_MODEL_SETTINGS existed
+    """The TrainConfig of a saved run; a saved configuration without a setting of UNSET_MODEL_SETTINGS
     reads as what it ran with."""
     if isinstance(data, dict) and isinstance(data.get("model"), dict):
-        data = {**data, "model": {**LEGACY_MODEL_SETTINGS, **data["model"]}}
+        data = {**data, "model": {**UNSET_MODEL_SETTINGS, **data["model"]}}
     return cfg.from_dict(data)
 
 
@@ -140,6 +141,38 @@ def fixed_by_checkpoint(key: str) -> bool:
     return parts[0] == "model" or key == "data.stereo" or (parts[0] == "stages" and parts[-1] in ("name", "train"))
 
 
+# What a continuation may change beside later stages' steps: how it runs and logs, and where its data lies.
+RESUMABLE_KEYS = ("precision", "threads", "checkpoint_every", "log_every", "image_every", "curve_every",
+                  "eval_batches", "data.root", "data.cache_dir")
+
+
+def check_resumable(state: Mapping[str, Any], saved: cfg.TrainConfig, config: cfg.TrainConfig) -> None:
+    """CheckpointError naming every key in which ``config`` departs from the checkpoint's configuration
+    ``saved`` where a continuation cannot follow: anything but RESUMABLE_KEYS and the steps of the
+    stage in progress (not below its step), of a later stage, or of the stage just finished (longer:
+    it continues)."""
+    stage_index, step = state["stage_index"], state["step"]
+    problems = []
+    for key, old, new in cfg.differences(saved, config):
+        parts = key.split(".")
+        if key in RESUMABLE_KEYS:
+            continue
+        if parts[0] == "stages" and parts[-1] == "steps" and len(parts) == 3 and new != "absent" and old != "absent":
+            index, steps = int(parts[1]), int(new)
+            if index > stage_index or (index == stage_index and steps >= step) or \
+                    (index == stage_index - 1 and step == 0 and steps >= int(old)):
+                continue
+            why = ("shorter than the step it is at" if index == stage_index else
+                   "finished: only the stage just finished can be made longer" if index < stage_index - 1 or
+                   step > 0 else "finished: it can be made longer, not shorter")
+            problems.append(f"{key}: checkpoint {old}, this run {new} ({why})")
+        else:
+            problems.append(f"{key}: checkpoint {old}, this run {new}")
+    if problems:
+        raise CheckpointError(f"--resume: a continuation keeps the checkpoint's configuration but its later stages' "
+                              f"steps and {', '.join(RESUMABLE_KEYS)}; refused: " + "; ".join(problems))
+
+
 def load_checkpoint(path: str, config: cfg.TrainConfig) -> dict[str, Any]:
     """The checkpoint's state, refused with a ValueError listing every key that differs where the
     checkpoint's configuration and this run's must agree."""
@@ -151,13 +184,64 @@ def load_checkpoint(path: str, config: cfg.TrainConfig) -> dict[str, Any]:
     return state
 
 
+@dataclass
+class SavedRun:
+    """What a trained run's file holds for inference: a checkpoint.pt of epc.train or a weights.pt of
+    epc.export (kind), its configuration, the networks' state dicts, and the moving-mask rule that its
+    last evaluation calibrated (None where it has none: no validation worlds, or a checkpoint taken
+    inside a stage, whose networks the rule was not chosen for)."""
+
+    path: str
+    kind: str
+    config: cfg.TrainConfig
+    networks: Mapping[str, Any]
+    mask_rule: MovingMaskRule | None
+
+    def modules(self) -> dict[str, nn.Module]:
+        """The configuration's networks holding the saved weights."""
+        return _networks_with(self.config, self.networks, self.path)
+
+
+def read_saved_run(path: str) -> SavedRun:
+    """A run directory (its checkpoint.pt, else its weights.pt), a checkpoint.pt or a weights.pt;
+    FileNotFoundError / ValueError naming the file otherwise."""
+    if os.path.isdir(path):
+        found = [os.path.join(path, n) for n in (CHECKPOINT, WEIGHTS) if os.path.isfile(os.path.join(path, n))]
+        if not found:
+            raise FileNotFoundError(f"{path}: holds neither {CHECKPOINT} (epc.train) nor {WEIGHTS} (epc.export)")
+        path = found[0]
+    elif not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no checkpoint (expected a run directory of epc.train, its {CHECKPOINT} "
+                                f"or a {WEIGHTS} of epc.export)")
+    weights = _read_weights(path, refuse=False)
+    if weights is not None:
+        return weights
+    state, config = read_checkpoint(path)
+    return SavedRun(path, "checkpoint", config, state["networks"], _checkpoint_mask_rule(state, config))
+
+
+def _checkpoint_mask_rule(state, config):
+    """The calibrated rule of the stage a checkpoint has just finished (its step is 0 and that stage's
+    evaluation is in its results), None otherwise."""
+    stage_index = state.get("stage_index", 0)
+    if state.get("step", 0) != 0 or stage_index < 1 or stage_index > len(config.stages):
+        return None
+    evaluation = state.get("results", {}).get("stages", {}).get(config.stages[stage_index - 1].name, {})
+    return mask_rule_from(evaluation.get("segmentation_calibrated"), config.segmentation_statistic)
+
+
+def mask_rule_from(fields: Mapping[str, Any] | None, statistic: str) -> MovingMaskRule | None:
+    """The rule of the configuration's segmentation_statistic and eval.json's "segmentation_calibrated"
+    (its threshold and scale), None where they are absent."""
+    if not isinstance(fields, Mapping) or not all(k in fields for k in ("threshold", "scale")):
+        return None
+    return MovingMaskRule(statistic, float(fields["threshold"]), float(fields["scale"]))
+
+
 def load_run(path: str) -> tuple[cfg.TrainConfig, dict[str, nn.Module]]:
-    """(config, networks) of a trained run: a run directory or its checkpoint file."""
-    ckpt = os.path.join(path, CHECKPOINT) if os.path.isdir(path) else path
-    if not os.path.exists(ckpt):
-        raise FileNotFoundError(f"{ckpt}: no checkpoint (expected a run directory of epc.train or a checkpoint.pt)")
-    state, config = read_checkpoint(ckpt)
-    return config, _networks_with(config, state["networks"], ckpt)
+    """(config, networks) of a trained run: a run directory, its checkpoint.pt or a weights.pt."""
+    run = read_saved_run(path)
+    return run.config, run.modules()
 
 
 def _networks_with(config: cfg.TrainConfig, saved: Mapping[str, Any], path: str) -> dict[str, nn.Module]:
@@ -172,18 +256,44 @@ def _networks_with(config: cfg.TrainConfig, saved: Mapping[str, Any], path: str)
     return nets
 
 
-def save_weights(config: cfg.TrainConfig, nets: "Mapping[str, nn.Module] | Networks", path: str) -> str:
-    """Writes the three networks' state dicts (plain CPU tensors) and the configuration (a JSON
-    string) to ``path`` (a directory: path/weights.pt), atomically; readable with
-    ``torch.load(path, weights_only=True)``, which runs no pickled code. Returns the file written."""
+def save_weights(config: cfg.TrainConfig, nets: "Mapping[str, nn.Module] | Networks", path: str,
+                 mask_rule: MovingMaskRule | None = None) -> str:
+    """Writes the three networks' state dicts (plain CPU tensors), the configuration and the
+    calibrated moving-mask rule (JSON strings) to ``path`` (a directory: path/weights.pt),
+    atomically; readable with ``torch.load(path, weights_only=True)``, which runs no pickled code.
+    Returns the file written."""
     if os.path.isdir(path):
         path = os.path.join(path, WEIGHTS)
     modules = nets.nets if isinstance(nets, Networks) else nets
     state = {"format": WEIGHTS_FORMAT, "config": json.dumps(cfg.to_dict(config)),
+             "mask_rule": json.dumps(dataclasses.asdict(mask_rule) if mask_rule else None),
              "networks": {name: {k: v.detach().cpu().contiguous() for k, v in modules[name].state_dict().items()}
                           for name in ("depth", "motion", "flow")}}
     save_checkpoint(path, state)
     return path
+
+
+def _read_weights(path: str, refuse: bool = True) -> SavedRun | None:
+    """The SavedRun of a weights.pt, loaded with ``weights_only=True``; for another file a ValueError
+    naming it (refuse) or None."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:   # a checkpoint (its random states are refused by weights_only), or no torch file
+        if not refuse:
+            return None
+        raise ValueError(f"{path}: cannot be read as the weights of python -m epc.export ({type(e).__name__}); "
+                         "a run's checkpoint.pt is exported with python -m epc.export RUN --out DIR") from None
+    if not isinstance(state, dict) or state.get("format") != WEIGHTS_FORMAT:
+        if not refuse:
+            return None
+        raise ValueError(f"{path}: not a weights file of python -m epc.export (no format {WEIGHTS_FORMAT!r})")
+    try:
+        config = saved_config(json.loads(state["config"]))
+        rule = json.loads(state.get("mask_rule", "null"))
+        rule = MovingMaskRule(**rule) if rule is not None else None
+    except (ValueError, TypeError, KeyError) as e:
+        raise ValueError(f"{path}: the configuration cannot be read ({e})") from None
+    return SavedRun(path, "weights", config, state["networks"], rule)
 
 
 def load_weights(path: str, size: Sequence[int] | None = None, device: str | torch.device = "cpu"
@@ -194,19 +304,13 @@ def load_weights(path: str, size: Sequence[int] | None = None, device: str | tor
         path = os.path.join(path, WEIGHTS)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such file (expected the weights of python -m epc.export)")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:   # a checkpoint (its random states are refused by weights_only), or no torch file
-        raise ValueError(f"{path}: cannot be read as the weights of python -m epc.export ({type(e).__name__}); "
-                         "a run's checkpoint.pt is exported with python -m epc.export RUN --out DIR") from None
-    if not isinstance(state, dict) or state.get("format") != WEIGHTS_FORMAT:
-        raise ValueError(f"{path}: not a weights file of python -m epc.export (no format {WEIGHTS_FORMAT!r})")
-    try:
-        config = saved_config(json.loads(state["config"]))
-    except (ValueError, TypeError, KeyError) as e:
-        raise ValueError(f"{path}: the configuration cannot be read ({e})") from None
-    nets = _networks_with(config, state["networks"], path)
-    return config, Networks(nets, size or (config.data.height, config.data.width), device)
+    return _networks_of(_read_weights(path), size, device)
+
+
+def _networks_of(run: SavedRun, size, device):
+    nets = run.modules()
+    size = size or (run.config.data.height, run.config.data.width)
+    return run.config, Networks(nets, size, device, run.mask_rule)
 
 
 MIN_SIZE = 32   # as epc.config.validate: four output scales of a 7-level DispNet
@@ -229,18 +333,19 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def load_networks(path: str, size: Sequence[int] | None = None, device: str | torch.device = "cpu"
                   ) -> tuple[cfg.TrainConfig, "Networks"]:
-    """(config, Networks) of an epc.train run directory or checkpoint; ValueError / FileNotFoundError
-    naming the file when it is missing or no compatible checkpoint."""
-    config, nets = load_run(path)
-    return config, Networks(nets, size or (config.data.height, config.data.width), device)
+    """(config, Networks) of an epc.train run directory, its checkpoint.pt or a weights.pt of epc.export;
+    ValueError / FileNotFoundError naming the file when it is missing or none of these."""
+    return _networks_of(read_saved_run(path), size, device)
 
 
 class Networks:
     """DepthNet, MotionNet and OptFlowNet of a run; inputs (3, h, w) or (B, 3, h, w) at ``size``."""
 
-    def __init__(self, nets: Mapping[str, nn.Module], size: Sequence[int], device: str | torch.device = "cpu") -> None:
+    def __init__(self, nets: Mapping[str, nn.Module], size: Sequence[int], device: str | torch.device = "cpu",
+                 mask_rule: MovingMaskRule | None = None) -> None:
         self.nets = {k: v.to(device).eval() for k, v in nets.items()}
         self.size, self.device = tuple(int(s) for s in size), torch.device(device)
+        self.mask_rule = mask_rule   # the run's calibrated moving mask (SavedRun.mask_rule)
 
     def _x(self, image):
         x = image[None] if image.dim() == 3 else image
@@ -271,7 +376,7 @@ class Networks:
             raise ValueError(f"{name}: expected an (H, W, 3) RGB image, got shape {rgb.shape}")
         scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(rgb.dtype, 1.0)
         small = resize_image(np.asarray(rgb, np.float32) / np.float32(scale), *self.size)
-        return torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1)))
+        return to_chw(small)
 
     @torch.no_grad()
     def depth_of_image(self, rgb: np.ndarray) -> np.ndarray:
@@ -292,6 +397,28 @@ class Networks:
             forward = resize_flow(forward, tuple(rgb1.shape[:2]))
         return forward[0].permute(1, 2, 0).contiguous().numpy().astype(np.float32)
 
+    @torch.no_grad()
+    def moving_mask_of_images(self, rgb1: np.ndarray, rgb2: np.ndarray, K: np.ndarray,
+                              rgb0: np.ndarray | None = None) -> np.ndarray:
+        """The moving mask (H, W) bool of image 1 against image 2 (RGB of one size, as depth_of_image) by
+        the run's calibrated rule (mask_rule), as epc.predict draws it: K (3, 3) at the images' size;
+        rgb0 the frame before image 1 (MotionNet's triplet; default image 1 itself)."""
+        if self.mask_rule is None:
+            raise ValueError("moving_mask_of_images: these networks carry no calibrated moving-mask rule (a run "
+                             "without validation worlds, or a checkpoint inside a stage): set networks.mask_rule "
+                             "to an epc.hmp.MovingMaskRule")
+        if rgb1.shape != rgb2.shape:
+            raise ValueError(f"moving_mask_of_images: the images differ in shape, {rgb1.shape} and {rgb2.shape}")
+        x1, x2 = (self._image(rgb, "moving_mask_of_images") for rgb in (rgb1, rgb2))
+        x0 = x1 if rgb0 is None else self._image(rgb0, "moving_mask_of_images")
+        H, W = rgb1.shape[:2]
+        K_net = scale_intrinsics(torch.as_tensor(np.asarray(K, np.float64)).float()[None], self.size[1] / W,
+                                 self.size[0] / H)
+        forward, backward = self.flows(x1, x2)
+        T = self.poses(x1, x0, x2)[:, 1].float()
+        mask = self.mask_rule.mask(self.depth(x1), self.depth(x2), forward, backward, K_net, T)[0, 0].numpy()
+        return cv2.resize(mask.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+
     def flow_at(self, sample: Mapping[str, Any], size: Sequence[int]) -> np.ndarray:
         """Flow target -> next source of a dataset sample, (H, W, 2) numpy at ``size`` (vectors scaled)."""
         fw, _ = self.flows(sample["target"], sample["sources"][-1])
@@ -307,10 +434,7 @@ class Networks:
             if n == 0:
                 steps.append(np.linalg.inv(T[0]))
             steps.append(T[1])
-        chain = [np.eye(4)]
-        for T in steps:
-            chain.append(chain[-1] @ np.linalg.inv(T))
-        return np.stack(chain)
+        return chain_poses(steps)
 
 
 def resize_map(x: np.ndarray | torch.Tensor, size: Sequence[int]) -> np.ndarray:

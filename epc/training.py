@@ -4,9 +4,14 @@ stages (checkpoints, exact resume, TensorBoard, held-out evaluation at every sta
 ``train(config, out_dir)`` runs every stage of a configuration (epc.config) and returns the
 evaluation dict; ``python -m epc.train`` is its command line. The run directory receives
 config.json, checkpoint.pt (atomic, epc.runs), TensorBoard events (every loss term, the learning
-rate, pictures of the input, depth, flow, V and S) and, on the synthetic world, eval.json and the
-learning curves: held-out metrics before the first step, at every stage end and every curve_every
-steps (eval.json "curve", TensorBoard heldout/<task>/<metric>, curves.png).
+rate, pictures of the input, depth, flow, V and S) and eval.json, by data source (Evaluation):
+
+- the synthetic world: the held-out protocol at every stage end and the learning curves: held-out
+  metrics before the first step, at every stage end and every curve_every steps (eval.json
+  "curve", TensorBoard heldout/<task>/<metric>, curves.png);
+- one's own footage: the held-out frames' view-synthesis errors at every stage end;
+- KITTI raw: at the end, the depth of the Eigen test split where data.root holds it (else one line
+  says how to score the run later with ``python -m epc.eval depth``).
 """
 import json
 import os
@@ -21,13 +26,18 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from . import config as cfg
+from .atomic import atomic_write
+from .data.base import stack_samples, to_chw
+from .data.io import DataFileError
 from .geometry import pose_vec_to_mat
 from .losses import LossTerms, LossWeights, needed_networks, needs_source_depth, snippet_losses
 from .progress import ProgressBar
+from .protocols.benchmarks import KITTI_DEPTH_GT_CACHE, print_result, score_depth
+from .protocols.files import EvalInputError
 from .protocols.synthetic import baselines, evaluate_networks, print_results, protocol as synthetic_protocol
 from .protocols import video as video_protocol
-from .runs import (CHECKPOINT, Networks, build_datasets, build_networks, build_validation_set, load_checkpoint,
-                   save_checkpoint)
+from .runs import (CHECKPOINT, CheckpointError, Networks, build_datasets, build_networks, build_validation_set,
+                   check_resumable, load_checkpoint, save_checkpoint, saved_config)
 
 if TYPE_CHECKING:
     from torch.utils.tensorboard import SummaryWriter
@@ -55,14 +65,14 @@ def batch_indices(step: int, batch_size: int, size: int, seed: int, stage_index:
 
 
 def collate(dataset: Dataset, indices: Sequence[int]) -> dict[str, torch.Tensor]:
-    items = [dataset[i] for i in indices]
-    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+    """The batch of the samples at ``indices``."""
+    return stack_samples([dataset[i] for i in indices])
 
 
 def stage_weights(stage: cfg.StageConfig, config: cfg.TrainConfig) -> LossWeights:
-    """The stage's LossWeights: its lambda vector, plus the stereo weights in depth stages."""
-    weights = LossWeights.from_vector(stage.lambdas, cvs=config.stereo_weights[0], cs=config.stereo_weights[1],
-                                      lr=config.stereo_weights[2])
+    """The stage's LossWeights: its named weights, plus the stereo weights in depth stages."""
+    named = {**vars(stage.weights), **vars(config.stereo_weights)}
+    weights = LossWeights(**{name: float(value) for name, value in named.items()})
     if stage.train != "depth_motion":   # the stereo terms train depth only
         weights.cvs = weights.cs = weights.lr = 0.0
     return weights
@@ -229,6 +239,9 @@ def log_pictures(writer: "SummaryWriter", nets: Nets, batch: Batch, global_step:
     from .visualize import colorize_depth, flow_to_color
     from .hmp import parse_motion
 
+    modes = {name: net.training for name, net in nets.items()}
+    for net in nets.values():   # eval mode: a picture must not move DepthNet's batch-norm statistics (stereo)
+        net.eval()
     with torch.no_grad():
         target, source = batch["target"][:1], batch["sources"][:1, 1]
         disp = nets["depth"](target)[0][:, :1]
@@ -236,51 +249,17 @@ def log_pictures(writer: "SummaryWriter", nets: Nets, batch: Batch, global_step:
         vec = nets["motion"](torch.cat([target, batch["sources"][:1, 0], source], 1))
         parsed = parse_motion(1 / disp, 1 / nets["depth"](source)[0][:, :1], forward[0], backward[0], batch["K"][:1],
                               pose_vec_to_mat(vec[:, 1]), 0.01)
+    for name, net in nets.items():
+        net.train(modes[name])
     writer.add_image(prefix + "input", target[0], global_step)
-    writer.add_image(prefix + "depth", torch.from_numpy(colorize_depth(1 / disp[0, 0].numpy())).permute(2, 0, 1),
-                     global_step)
-    writer.add_image(prefix + "flow",
-                     torch.from_numpy(flow_to_color(forward[0][0].permute(1, 2, 0).numpy())).permute(2, 0, 1),
-                     global_step)
+    writer.add_image(prefix + "depth", to_chw(colorize_depth(1 / disp[0, 0].numpy())), global_step)
+    writer.add_image(prefix + "flow", to_chw(flow_to_color(forward[0][0].permute(1, 2, 0).numpy())), global_step)
     writer.add_image(prefix + "visibility", parsed.visibility[0], global_step)
     writer.add_image(prefix + "moving_mask", parsed.moving_mask[0].clamp(0, 1), global_step)
 
 
-def evaluate_held_out(config: cfg.TrainConfig, nets: Nets, test_set: Dataset, writer: "SummaryWriter | None",
-                      global_step: int, validation_set: Dataset | None = None) -> dict[str, Any]:
-    """A stage end's evaluation on the held-out set: the synthetic protocol's metrics (with the moving
-    mask's threshold chosen on validation_set where given), or on one's own footage the view-synthesis
-    errors (also to TensorBoard, with pictures of a held-out snippet)."""
-    networks = Networks(nets, (config.data.height, config.data.width))
-    if config.data.source == "synthetic":
-        return evaluate_networks(networks, test_set, config.data.batch_size, config.eval_batches,
-                                 metric_depth=config.data.stereo, validation=validation_set,
-                                 statistic=config.segmentation_statistic)
-    result = video_protocol.evaluate_photometric(networks, test_set, config.data.batch_size, config.eval_batches)
-    if writer is not None:
-        for name, value in result["photometric"].items():
-            writer.add_scalar(f"held_out/photometric_{name}", value, global_step)
-        log_pictures(writer, nets, collate(test_set, [0]), global_step, prefix="held_out/")
-    return result
-
-
-def held_out_results(config: cfg.TrainConfig, results: Mapping[str, Any], train_set: Dataset, test_set: Dataset,
-                     base: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """eval.json: the latest stage's evaluation, the baselines (``base`` where already computed),
-    every stage's, the learning curve (synthetic world) and the protocol."""
-    final = dict(list(results["stages"].values())[-1])
-    if config.data.source == "synthetic":
-        final["baselines"] = base or baselines(train_set, test_set)
-        final["protocol"] = synthetic_protocol(config.data.stereo, config.segmentation_statistic)
-        final["curve"] = list(results.get("curve", []))
-    else:
-        final["baselines"] = video_protocol.baselines(test_set, config.data.batch_size, config.eval_batches)
-        final["protocol"] = dict(video_protocol.PROTOCOL)
-    final["stages"] = dict(results["stages"])
-    return final
-
-
 CURVES_PNG = "curves.png"
+EVAL_JSON = "eval.json"
 
 
 def curve_due(stage: cfg.StageConfig, step: int, config: cfg.TrainConfig) -> bool:
@@ -319,129 +298,338 @@ def write_curves(path: str, curve: Sequence[Mapping[str, Any]], base: Mapping[st
     ok, png = cv2.imencode(".png", plot_curves(curve, base, stage_ends(config))[..., ::-1])   # cv2 writes BGR
     if not ok:
         raise RuntimeError(f"could not encode {path}")
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(png.tobytes())
-    os.replace(tmp, path)
+    atomic_write(path, png.tobytes())
+
+
+def write_json(path: str, result: Mapping[str, Any]) -> None:
+    """eval.json, replaced whole: a reader during a run finds the previous stage's or this one's."""
+    atomic_write(path, json.dumps(result, indent=2))
+
+
+def network_view(config: cfg.TrainConfig, nets: Nets) -> Networks:
+    """The networks as the evaluations run them: eval mode, no gradient, at the training size."""
+    return Networks(nets, (config.data.height, config.data.width))
+
+
+def evaluate_kitti_depth(config: cfg.TrainConfig, nets: Nets, out_dir: str, gt_cache: str | None = KITTI_DEPTH_GT_CACHE
+                         ) -> dict[str, Any] | None:
+    """A KITTI run's end: its depth on the Eigen test split (the shipped list, GT from the Velodyne
+    scans) under data.root, scored by epc.protocols.benchmarks.score_depth as `epc.eval depth
+    --checkpoint` scores it (median-scaled; a stereo run's metric depth not); writes eval.json
+    ({"depth": metrics, "benchmark", "protocol", "counts"}), prints the table and returns eval.json's
+    dict. Where the split's files are not under data.root, one line says so and how to score the run
+    later, and it returns None: the run itself has succeeded."""
+    root, stereo = config.data.root, config.data.stereo
+    try:
+        result = score_depth(root, nets=network_view(config, nets), median_scaling=not stereo, split_file=None,
+                             gt_cache=gt_cache)
+    except (EvalInputError, DataFileError, OSError) as e:   # a missing or unreadable file names itself
+        print(f"epc.train: no depth evaluation ran: the Eigen test split (epc/data/splits/eigen/test_files.txt) "
+              f"is not under data.root {root}: {e}; score the run later with "
+              f"python -m epc.eval depth --checkpoint {out_dir} --data-root KITTI_RAW")
+        return None
+    result["protocol"]["predictions"] = (f"the run's networks at {config.data.height}x{config.data.width} (eval mode, "
+                                         "no gradient) at the end of training, resized to the GT size")
+    if stereo:
+        result["protocol"]["run_depth"] = "metric (a stereo run, data.stereo): scored without median scaling"
+    final = {"depth": result["metrics"], "benchmark": result["benchmark"], "protocol": result["protocol"],
+             "counts": result["counts"]}
+    write_json(os.path.join(out_dir, EVAL_JSON), final)
+    print_result(result)
+    return final
+
+
+class Evaluation:
+    """What a run evaluates, chosen once from its data source (choose_evaluation). This one:
+    nothing (the DDP ranks but the first, which writes and evaluates)."""
+    curves = False   # whether the run takes held-out learning-curve points (curve_every, step 0)
+
+    def curve_point(self, run: "Run", stage: cfg.StageConfig, global_step: int) -> None:
+        """A learning-curve point of the networks as they are at global_step (with curves only)."""
+        raise NotImplementedError
+
+    def stage_end(self, run: "Run", stage: cfg.StageConfig, global_step: int) -> None:
+        """The evaluation at the end of a stage, before its last checkpoint."""
+
+    def finish(self, run: "Run") -> dict[str, Any]:
+        """Once the last stage is done: eval.json written and the results printed; returns the run's
+        evaluation dict (here the results the checkpoint keeps)."""
+        return run.results
+
+
+class SyntheticEvaluation(Evaluation):
+    """The synthetic world: the held-out protocol (epc.protocols.synthetic) at every stage end (the
+    moving mask's threshold chosen on the validation worlds) and on the learning curve; curves.png
+    at every stage end, eval.json at the end."""
+    curves = True
+
+    def __init__(self) -> None:
+        self.base = None   # the baselines, computed once at the first stage end that draws them
+
+    def held_out(self, run: "Run", validation: Dataset | None = None) -> dict[str, Any]:
+        """The protocol's metrics of the networks on the held-out worlds."""
+        c = run.config
+        return evaluate_networks(network_view(c, run.nets), run.test_set, c.data.batch_size, c.eval_batches,
+                                 metric_depth=c.data.stereo, validation=validation, statistic=c.segmentation_statistic)
+
+    def curve_point(self, run: "Run", stage: cfg.StageConfig, global_step: int) -> None:
+        add_curve_point(run.results, run.writer, stage, global_step, self.held_out(run))
+
+    def stage_end(self, run: "Run", stage: cfg.StageConfig, global_step: int) -> None:
+        run.results["stages"][stage.name] = self.held_out(run, run.validation_set)
+        add_curve_point(run.results, run.writer, stage, global_step, run.results["stages"][stage.name])
+        self.base = self.base or baselines(run.train_set, run.test_set)
+        write_curves(os.path.join(run.out_dir, CURVES_PNG), run.results["curve"], self.base, run.config)
+
+    def finish(self, run: "Run") -> dict[str, Any]:
+        """eval.json: the latest stage's evaluation, the baselines, the protocol, the learning curve and
+        every stage's evaluation."""
+        c, results = run.config, run.results
+        final = dict(list(results["stages"].values())[-1])
+        final["baselines"] = self.base or baselines(run.train_set, run.test_set)
+        final["protocol"] = synthetic_protocol(c.data.stereo, c.segmentation_statistic)
+        final["curve"] = list(results.get("curve", []))
+        final["stages"] = dict(results["stages"])
+        write_json(os.path.join(run.out_dir, EVAL_JSON), final)
+        print_results(final)
+        return final
+
+
+class FootageEvaluation(Evaluation):
+    """One's own footage: the view-synthesis errors of the held-out frames (epc.protocols.video) at
+    every stage end, also to TensorBoard with pictures of a held-out snippet; eval.json at every stage
+    end (a long run shows each stage's result) and at the end."""
+
+    def stage_end(self, run: "Run", stage: cfg.StageConfig, global_step: int) -> None:
+        c = run.config
+        result = video_protocol.evaluate_photometric(network_view(c, run.nets), run.test_set, c.data.batch_size,
+                                                     c.eval_batches)
+        if run.writer is not None:
+            for name, value in result["photometric"].items():
+                run.writer.add_scalar(f"heldout/photometric/{name}", value, global_step)
+            log_pictures(run.writer, run.nets, collate(run.test_set, [0]), global_step, prefix="heldout/")
+        run.results["stages"][stage.name] = result
+        write_json(os.path.join(run.out_dir, EVAL_JSON), self.eval_json(run))
+
+    def eval_json(self, run: "Run") -> dict[str, Any]:
+        """The latest stage's evaluation, the identity baseline, the protocol and every stage's."""
+        c, results = run.config, run.results
+        final = dict(list(results["stages"].values())[-1])
+        final["baselines"] = video_protocol.baselines(run.test_set, c.data.batch_size, c.eval_batches)
+        final["protocol"] = dict(video_protocol.PROTOCOL)
+        final["stages"] = dict(results["stages"])
+        return final
+
+    def finish(self, run: "Run") -> dict[str, Any]:
+        final = self.eval_json(run)
+        write_json(os.path.join(run.out_dir, EVAL_JSON), final)
+        video_protocol.print_results(final)
+        return final
+
+
+class KittiDepthEvaluation(Evaluation):
+    """KITTI raw: no held-out set while the run trains; at its end, its depth on the Eigen test split
+    where data.root holds it (evaluate_kitti_depth)."""
+
+    def finish(self, run: "Run") -> dict[str, Any]:
+        return evaluate_kitti_depth(run.config, run.nets, run.out_dir, KITTI_DEPTH_GT_CACHE) or run.results
+
+
+def choose_evaluation(config: cfg.TrainConfig, test_set: Dataset | None, writes: bool) -> Evaluation:
+    """The data source's evaluation; only the process that writes the run's files evaluates."""
+    if not writes:
+        return Evaluation()
+    if config.data.source == "kitti":
+        return KittiDepthEvaluation()
+    if test_set is None:
+        return Evaluation()
+    return SyntheticEvaluation() if config.data.source == "synthetic" else FootageEvaluation()
+
+
+def join_process_group() -> tuple[bool, int, int]:
+    """(distributed, rank, world size): a DDP group where WORLD_SIZE > 1, else one process."""
+    if not (dist.is_available() and "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1):
+        return False, 0, 1
+    if not dist.is_initialized():   # gloo: the networks train on the CPU, whatever else the machine has
+        dist.init_process_group("gloo")
+    return True, dist.get_rank(), dist.get_world_size()
+
+
+def read_resume_state(config: cfg.TrainConfig, path: str) -> dict[str, Any]:
+    """The checkpoint a run continues; an unusable or incompatible one stops before any work."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"--resume: no checkpoint at {path}")
+    state = load_checkpoint(path, config)
+    check_resumable(state, saved_config(state["config"]), config)
+    return state
+
+
+def count_skipped(skipped: int, bad: Sequence[str], stage: cfg.StageConfig, step: int) -> int:
+    """A stage's count of skipped bf16 updates after a step whose non-finite gradients are ``bad``;
+    NonFiniteLoss once more than MAX_SKIPPED_STEPS were skipped."""
+    if not bad:
+        return skipped
+    # bf16: the update was skipped, as torch.amp.GradScaler does, so the weights stay finite
+    # (seen with oneDNN's bf16 backward of the 1x1 deepest levels at tiny image sizes).
+    skipped += 1
+    if skipped > MAX_SKIPPED_STEPS:
+        raise NonFiniteLoss(f"{skipped} bf16 steps with non-finite gradients (last at stage "
+                            f"{stage.name!r}, step {step}, in {bad[:3]}); use --precision fp32")
+    return skipped
+
+
+class Run:
+    """One process's part of train(): the networks, the data, the TensorBoard writer, the results the
+    checkpoints keep and the data source's evaluation. In a DDP group the first rank writes the files
+    and evaluates; every rank trains and meets the others at each checkpoint."""
+    nets: dict[str, nn.Module]          # set by build()
+    train_set: Dataset
+    test_set: Dataset | None
+    validation_set: Dataset | None
+
+    def __init__(self, config: cfg.TrainConfig, out_dir: str, progress: bool) -> None:
+        self.config, self.out_dir = config, out_dir
+        self.distributed, self.rank, self.world = join_process_group()
+        self.writes = self.rank == 0
+        self.progress = progress and self.writes
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.checkpoint_path = os.path.join(out_dir, CHECKPOINT)
+        self.results: dict[str, Any] = {"stages": {}, "curve": []}
+        self.writer: "SummaryWriter | None" = None
+        self.evaluation = Evaluation()
+
+    def build(self) -> None:
+        """The networks (initialised from config.seed) and the data sets; a stereo run whose terms could
+        not teach DepthNet is refused here, before any training."""
+        config = self.config
+        torch.manual_seed(config.seed)
+        os.makedirs(self.out_dir, exist_ok=True)
+        self.nets = build_networks(config)
+        self.train_set, self.test_set = build_datasets(config)
+        if config.data.stereo:
+            sample = self.train_set[0]
+            cfg.check_stereo_reach(config, sample["K"], sample["baseline"], sample["target"].shape[-1])
+        self.validation_set = build_validation_set(config) if self.writes else None
+
+    def resume(self, state: Mapping[str, Any]) -> tuple[int, int, dict[str, Any] | None]:
+        """Takes a checkpoint's networks, results and random generators; returns where the run goes on:
+        (stage index, step, optimizer state). A stage just finished that this run makes longer goes on
+        from its last step, with the optimizer state it finished with."""
+        for name, net in self.nets.items():
+            net.load_state_dict(state["networks"][name])
+        stage_index, step, self.results = state["stage_index"], state["step"], state["results"]
+        self.results.setdefault("curve", [])   # a checkpoint saved without learning curves
+        optimizer_state = state["optimizer"]
+        saved = saved_config(state["config"])
+        if stage_index > 0 and step == 0 and \
+                self.config.stages[stage_index - 1].steps > saved.stages[stage_index - 1].steps:
+            if state.get("finished_optimizer") is None:
+                raise CheckpointError(f"{self.checkpoint_path}: keeps no optimizer state of its finished stage "
+                                      f"{self.config.stages[stage_index - 1].name!r}, which cannot be made longer")
+            stage_index, optimizer_state = stage_index - 1, state["finished_optimizer"]
+            step = saved.stages[stage_index].steps
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+        return stage_index, step, optimizer_state
+
+    def start(self) -> None:
+        """config.json, the TensorBoard writer, the data source's evaluation and, on a learning curve
+        that has none yet, its point of the untrained networks (step 0)."""
+        if self.writes:
+            cfg.save(self.config, os.path.join(self.out_dir, "config.json"))
+        self.writer = make_writer(self.out_dir, self.writes)
+        self.evaluation = choose_evaluation(self.config, self.test_set, self.writes)
+        if self.evaluation.curves and not self.results["curve"] and self.config.curve_every is not None:
+            self.evaluation.curve_point(self, self.config.stages[0], 0)
+
+    def checkpoint(self, stage_index: int, step: int, optimizer: torch.optim.Optimizer | None,
+                   finished_optimizer: torch.optim.Optimizer | None = None) -> None:
+        """checkpoint.pt of the run at (stage_index, step), written by the first rank; every rank waits
+        for it. finished_optimizer: the state of the stage just finished, so that a continuation can
+        make that stage longer."""
+        if self.writes:
+            save_checkpoint(self.checkpoint_path, {
+                "config": cfg.to_dict(self.config), "stage_index": stage_index, "step": step, "results": self.results,
+                "networks": {k: v.state_dict() for k, v in self.nets.items()},
+                "optimizer": optimizer.state_dict() if optimizer is not None else None,
+                "finished_optimizer": finished_optimizer.state_dict() if finished_optimizer is not None else None,
+                "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(),
+            })
+        if self.distributed:
+            dist.barrier()
+
+    def wrap(self, trainable: Sequence[str]) -> dict[str, nn.Module]:
+        """The networks as the forward pass sees them: where distributed, those the stage trains
+        DDP-wrapped, so that they synchronise their gradients."""
+        wrapped = dict(self.nets)
+        if self.distributed:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+            wrapped.update({n: DDP(self.nets[n]) for n in trainable})
+        return wrapped
+
+    def train_stage(self, stage_index: int, step: int, optimizer_state: Mapping[str, Any] | None) -> None:
+        """Stage ``stage_index`` from ``step`` to its end: the optimisation steps, their logs, the
+        learning-curve points and checkpoints inside the stage, then its evaluation and the checkpoint
+        of its end (which keeps its optimizer state as finished_optimizer)."""
+        config, stage = self.config, self.config.stages[stage_index]
+        offset = sum(s.steps for s in config.stages[:stage_index])   # the global step at the stage's start
+        trainable = stage_networks(self.nets, stage)
+        wrapped = self.wrap(trainable)
+        optimizer = make_optimizer(self.nets, trainable, stage)
+        if optimizer_state is not None:
+            optimizer.load_state_dict(optimizer_state)
+        bar = ProgressBar(stage.name, stage.steps, "it", self.progress, initial=step)
+        skipped = 0
+        while step < stage.steps:
+            batch = collate(self.train_set, batch_indices(step, config.data.batch_size, len(self.train_set),
+                                                          config.seed, stage_index, self.rank, self.world))
+            total, terms, bad = train_step(self.nets, wrapped, trainable, optimizer, batch, stage, config, step)
+            skipped = count_skipped(skipped, bad, stage, step)
+            step += 1
+            self.log_step(bar, stage, step, offset + step, total, terms, batch)
+            if self.evaluation.curves and curve_due(stage, step, config):
+                self.evaluation.curve_point(self, stage, offset + step)
+                stage_networks(self.nets, stage)   # the evaluation put every network in eval mode
+            if step % config.checkpoint_every == 0 and step < stage.steps:
+                self.checkpoint(stage_index, step, optimizer)
+        bar.close()
+        self.evaluation.stage_end(self, stage, offset + stage.steps)
+        self.checkpoint(stage_index + 1, 0, None, optimizer)
+
+    def log_step(self, bar: ProgressBar, stage: cfg.StageConfig, step: int, global_step: int, total: torch.Tensor,
+                 terms: LossTerms, batch: Batch) -> None:
+        """The progress line after a step; to TensorBoard the loss terms and the learning rate every
+        log_every steps and at the stage end, pictures every image_every steps."""
+        config, writer = self.config, self.writer
+        term_values = {k: float(v.detach()) for k, v in terms.as_dict().items()}
+        bar.update(step, f"loss {float(total.detach()):.4f} "
+                         + " ".join(f"{k} {v:.3f}" for k, v in term_values.items() if v != 0))
+        if writer is not None and (step % config.log_every == 0 or step == stage.steps):
+            writer.add_scalar("loss/total", float(total.detach()), global_step)
+            for k, v in term_values.items():
+                writer.add_scalar(f"loss/{k}", v, global_step)
+            writer.add_scalar("lr", stage.lr, global_step)
+        if writer is not None and step % config.image_every == 0:
+            log_pictures(writer, self.nets, batch, global_step)
+
+    def finish(self) -> dict[str, Any]:
+        """Closes the TensorBoard writer; the data source's final evaluation (eval.json, the table)."""
+        if self.writer is not None:
+            self.writer.close()
+        return self.evaluation.finish(self)
 
 
 def train(config: cfg.TrainConfig, out_dir: str, resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Runs every stage of the configuration, resuming from out_dir/checkpoint.pt if asked.
     Returns the evaluation dict (also written to out_dir/eval.json on rank 0)."""
     cfg.validate(config)
-    distributed = dist.is_available() and "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1
-    rank, world = 0, 1
-    if distributed:
-        if not dist.is_initialized():
-            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-        rank, world = dist.get_rank(), dist.get_world_size()
-    writer_rank = rank == 0
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    ckpt_path = os.path.join(out_dir, CHECKPOINT)
-    state = None
-    if resume:   # an unusable or incompatible checkpoint stops before any work
-        if not os.path.exists(ckpt_path):
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        state = load_checkpoint(ckpt_path, config)
-    torch.manual_seed(config.seed)
-    os.makedirs(out_dir, exist_ok=True)
-    nets = build_networks(config)
-    train_set, test_set = build_datasets(config)
-    if config.data.stereo:   # refused before any work where the stereo terms could not teach DepthNet
-        sample = train_set[0]
-        cfg.check_stereo_reach(config, sample["K"], sample["baseline"], sample["target"].shape[-1])
-    validation_set = build_validation_set(config) if writer_rank else None
-    stage_index, step, results, optimizer_state = 0, 0, {"stages": {}, "curve": []}, None
-    if state is not None:
-        for name, net in nets.items():
-            net.load_state_dict(state["networks"][name])
-        stage_index, step, results = state["stage_index"], state["step"], state["results"]
-        results.setdefault("curve", [])   # a checkpoint of a version without learning curves
-        optimizer_state = state["optimizer"]
-        torch.set_rng_state(state["torch_rng"])
-        np.random.set_state(state["numpy_rng"])
-    if writer_rank:
-        cfg.save(config, os.path.join(out_dir, "config.json"))
-    writer = make_writer(out_dir, writer_rank)
-    def checkpoint(stage_index, step, optimizer):
-        if writer_rank:
-            save_checkpoint(ckpt_path, {
-                "config": cfg.to_dict(config), "stage_index": stage_index, "step": step, "results": results,
-                "networks": {k: v.state_dict() for k, v in nets.items()},
-                "optimizer": optimizer.state_dict() if optimizer is not None else None,
-                "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(),
-            })
-        if distributed:
-            dist.barrier()
-
-    curves = test_set is not None and writer_rank and config.data.source == "synthetic"
-    base = None   # the baselines, computed once at the first stage end that draws them
-
-    global_offset = sum(s.steps for s in config.stages[:stage_index])
-    if curves and not results["curve"] and config.curve_every is not None:   # the untrained networks: step 0
-        add_curve_point(results, writer, config.stages[0], 0, evaluate_held_out(config, nets, test_set, None, 0))
+    run = Run(config, out_dir, progress)
+    state = read_resume_state(config, run.checkpoint_path) if resume else None
+    run.build()
+    stage_index, step, optimizer_state = run.resume(state) if state is not None else (0, 0, None)
+    run.start()
     while stage_index < len(config.stages):
-        stage = config.stages[stage_index]
-        trainable = stage_networks(nets, stage)
-        wrapped = dict(nets)
-        if distributed:   # the networks this stage trains synchronise their gradients
-            from torch.nn.parallel import DistributedDataParallel as DDP
-            wrapped.update({n: DDP(nets[n]) for n in trainable})
-        optimizer = make_optimizer(nets, trainable, stage)
-        if optimizer_state is not None:
-            optimizer.load_state_dict(optimizer_state)
-            optimizer_state = None
-        bar = ProgressBar(stage.name, stage.steps, "it", progress and writer_rank, initial=step)
-        skipped = 0
-        while step < stage.steps:
-            batch = collate(train_set, batch_indices(step, config.data.batch_size, len(train_set), config.seed,
-                                                     stage_index, rank, world))
-            total, terms, bad = train_step(nets, wrapped, trainable, optimizer, batch, stage, config, step)
-            if bad:
-                # bf16: the update was skipped, as torch.amp.GradScaler does, so the weights stay finite
-                # (seen with oneDNN's bf16 backward of the 1x1 deepest levels at tiny image sizes).
-                skipped += 1
-                if skipped > MAX_SKIPPED_STEPS:
-                    raise NonFiniteLoss(f"{skipped} bf16 steps with non-finite gradients (last at stage "
-                                        f"{stage.name!r}, step {step}, in {bad[:3]}); use --precision fp32")
-            step += 1
-            term_values = {k: float(v.detach()) for k, v in terms.as_dict().items()}
-            bar.update(step, f"loss {float(total.detach()):.4f} "
-                             + " ".join(f"{k} {v:.3f}" for k, v in term_values.items() if v != 0))
-            g = global_offset + step
-            if writer is not None and (step % config.log_every == 0 or step == stage.steps):
-                writer.add_scalar("loss/total", float(total.detach()), g)
-                for k, v in term_values.items():
-                    writer.add_scalar(f"loss/{k}", v, g)
-                writer.add_scalar("lr", stage.lr, g)
-            if writer is not None and step % config.image_every == 0:
-                log_pictures(writer, nets, batch, g)
-            if curves and curve_due(stage, step, config):
-                add_curve_point(results, writer, stage, g, evaluate_held_out(config, nets, test_set, None, g))
-                stage_networks(nets, stage)   # the evaluation put every network in eval mode
-            if step % config.checkpoint_every == 0 and step < stage.steps:
-                checkpoint(stage_index, step, optimizer)
-        bar.close()
-        if test_set is not None and writer_rank:
-            results["stages"][stage.name] = evaluate_held_out(config, nets, test_set, writer,
-                                                              global_offset + stage.steps, validation_set)
-            if config.data.source != "synthetic":   # a long run on one's footage shows each stage's result
-                with open(os.path.join(out_dir, "eval.json"), "w") as f:
-                    json.dump(held_out_results(config, results, train_set, test_set), f, indent=2)
-        if curves:
-            add_curve_point(results, writer, stage, global_offset + stage.steps, results["stages"][stage.name])
-            base = base or baselines(train_set, test_set)
-            write_curves(os.path.join(out_dir, CURVES_PNG), results["curve"], base, config)
-        global_offset += stage.steps
-        stage_index, step = stage_index + 1, 0
-        checkpoint(stage_index, 0, None)
-    if writer is not None:
-        writer.close()
-    if test_set is None or not writer_rank:
-        return results
-    final = held_out_results(config, results, train_set, test_set, base)
-    with open(os.path.join(out_dir, "eval.json"), "w") as f:
-        json.dump(final, f, indent=2)
-    (print_results if config.data.source == "synthetic" else video_protocol.print_results)(final)
-    return final
+        run.train_stage(stage_index, step, optimizer_state)
+        stage_index, step, optimizer_state = stage_index + 1, 0, None
+    return run.finish()

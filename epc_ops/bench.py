@@ -268,7 +268,8 @@ def cases(selected, small=False):
 
 def main(argv=None):
     ops = ["warp", "splat", "cost_volume", "rigid_flow", "structural_cost"]
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m epc_ops.bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--op", nargs="*", default=ops, choices=ops, help="operators to time (default: all)")
     parser.add_argument("--repeats", type=int, default=9, help="rounds of timed samples per case (medians reported)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")

@@ -6,7 +6,7 @@ import torch
 
 SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared")
 
-# Agreement bars of the issues: 1e-5 in float32, 1e-10 in float64.
+# Agreement bars of the operators against their references: 1e-5 in float32, 1e-10 in float64.
 TOLERANCE = {torch.float32: 1e-5, torch.float64: 1e-10}
 
 

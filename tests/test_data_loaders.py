@@ -1,4 +1,4 @@
-"""epc.data.kitti / epc.data.other: loaders on tiny fake dataset folders (tmp_path), with the
+"""epc.data.kitti / sintel / make3d / footage: loaders on tiny fake dataset folders (tmp_path), with the
 real calibration files copied from ../shared/data."""
 import math
 import os
@@ -12,10 +12,12 @@ import pytest
 import torch
 
 from epc.data import io
+from epc.data.base import DEFAULT_FOV_DEG, intrinsics_from_fov
 from epc.data.kitti import KittiFlow, KittiOdometry, KittiRawSnippets, split_path
 from epc.data.kitti import _parse_raw_split_line
-from epc.data.other import (DEFAULT_FOV_DEG, FrameFolderSnippets, Make3D, Sintel,
-                            VideoSnippets, intrinsics_from_fov)
+from epc.data.footage import FrameFolderSnippets, VideoSnippets
+from epc.data.make3d import Make3D
+from epc.data.sintel import Sintel
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
 DATE, DRIVE = "2011_09_26", "2011_09_26_drive_0001_sync"

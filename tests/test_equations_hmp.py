@@ -127,8 +127,8 @@ def test_points_behind_the_camera_project_with_z_clamped_to_1e_3():
 
 
 def test_visibility_is_the_clamped_splat_of_ones_by_hand():
-    # Two source pixels land on target (0, 1) with weights 0.5 + 0.5 + (pixel (0,1) itself) 1 -> clamp 1;
-    # a half-pixel shift elsewhere gives halves.
+    # Three source pixels land on target (0, 1): columns 0 and 1 with all their mass, column 2 with half of
+    # it, 1 + 1 + 0.5 = 2.5 -> clamp 1; the half-pixel shifts leave halves on columns 2 and 3.
     flow = torch.zeros(1, 2, 1, 4, dtype=torch.float64)
     flow[0, 0] = torch.tensor([1.0, 0.0, -0.5, 0.5])
     # Column 0 -> 1 (mass 1 on 1), column 1 stays (1 on 1), column 2 -> 1.5 (0.5 on 1, 0.5 on 2),

@@ -1,4 +1,4 @@
-"""Algorithm 1 as configured: every stage's lambdas, alpha_s, learning rate and length in the
+"""Algorithm 1 as configured: every stage's loss weights (the lambdas), alpha_s, learning rate and length in the
 presets, the stereo weights, the optimiser, and which networks a training step changes (the
 others are frozen: not one of their numbers moves)."""
 import pytest
@@ -10,26 +10,27 @@ from epc.losses import LossWeights
 
 NAMES = ["1_depth_motion", "2_flow", "3a_depth_round1", "3b_flow_round1", "3a_depth_round2", "3b_flow_round2"]
 KINDS = ["depth_motion", "flow"] * 3
+W = cfg.StageWeights
 
 
 def _table(stages):
-    return [(s.name, s.train, s.lambdas, s.alpha_s, s.lr, s.steps) for s in stages]
+    return [(s.name, s.train, s.weights, s.alpha_s, s.lr, s.steps) for s in stages]
 
 
 def test_algorithm1_is_the_papers_schedule():
     stages = cfg.algorithm1(11, 22, 33, 44)
-    mono_depth, flow = [1, 0, 1, 0, 0, 0, 0], [0, 1, 0, 1, 0, 0, 0]
-    round_depth, round_flow = [1, 0, 1, 0, 0.05, 0.25, 0], [0, 1, 0, 1, 0, 0, 0.005]
+    mono_depth, flow = W(dvs=1, ds=1), W(fvs=1, fs=1)
+    round_depth, round_flow = W(dvs=1, ds=1, dc=0.05, mc=0.25), W(fvs=1, fs=1, fc=0.005)
     assert _table(stages) == [
         (NAMES[0], KINDS[0], mono_depth, 0.0, 2e-4, 11), (NAMES[1], KINDS[1], flow, 0.0, 2e-4, 22),
         (NAMES[2], KINDS[2], round_depth, 0.01, 2e-5, 33), (NAMES[3], KINDS[3], round_flow, 0.01, 2e-5, 44),
         (NAMES[4], KINDS[4], round_depth, 0.01, 2e-5, 33), (NAMES[5], KINDS[5], round_flow, 0.01, 2e-5, 44)]
     # Its options change exactly what they name.
     other = cfg.algorithm1(1, 2, 3, 4, rounds=1, lr=1e-3, lr_round=1e-4, fc=0.5, ds=0.2, mc=0.3)
-    assert _table(other) == [(NAMES[0], KINDS[0], [1, 0, 0.2, 0, 0, 0, 0], 0.0, 1e-3, 1),
+    assert _table(other) == [(NAMES[0], KINDS[0], W(dvs=1, ds=0.2), 0.0, 1e-3, 1),
                              (NAMES[1], KINDS[1], flow, 0.0, 1e-3, 2),
-                             (NAMES[2], KINDS[2], [1, 0, 0.2, 0, 0.05, 0.3, 0], 0.01, 1e-4, 3),
-                             (NAMES[3], KINDS[3], [0, 1, 0, 1, 0, 0, 0.5], 0.01, 1e-4, 4)]
+                             (NAMES[2], KINDS[2], W(dvs=1, ds=0.2, dc=0.05, mc=0.3), 0.01, 1e-4, 3),
+                             (NAMES[3], KINDS[3], W(fvs=1, fs=1, fc=0.5), 0.01, 1e-4, 4)]
 
 
 def test_kitti_mono_preset():
@@ -38,41 +39,41 @@ def test_kitti_mono_preset():
     assert (c.data.source, c.data.height, c.data.width, c.data.batch_size, c.data.stereo) == ("kitti", 256, 832, 4, False)
     assert (c.model.depth_width, c.model.motion_width, c.model.flow_width) == (1.0, 1.0, 1.0)
     assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.flow_scales is None
-    assert c.stereo_weights == [4.0, 10.0, 1.0]
+    assert c.stereo_weights == cfg.StereoWeights(cvs=4.0, cs=10.0, lr=1.0)
 
 
 def test_kitti_stereo_preset():
     c = cfg.preset("kitti-stereo")
-    depth, flow = [1, 0, 1, 0, 0, 0, 0], [0, 1, 0, 1, 0, 0, 0]
-    expected = [(NAMES[0], KINDS[0], [2.5, 0, 1, 0, 0, 0, 0], 0.0, 2e-4, 145_000), (NAMES[1], KINDS[1], flow, 0.0, 2e-4, 100_000)]
+    depth, flow = W(dvs=1, ds=1), W(fvs=1, fs=1)
+    expected = [(NAMES[0], KINDS[0], W(dvs=2.5, ds=1), 0.0, 2e-4, 145_000), (NAMES[1], KINDS[1], flow, 0.0, 2e-4, 100_000)]
     for r in (1, 2):
-        expected += [(f"3a_depth_round{r}", "depth_motion", [2.5, 0, 1, 0, 0.05, 0.25, 0], 0.01, 2e-5, 10_000),
-                     (f"3b_flow_round{r}", "flow", [0, 1, 0, 1, 0, 0, 0.02], 0.01, 2e-5, 30_000)]
+        expected += [(f"3a_depth_round{r}", "depth_motion", W(dvs=2.5, ds=1, dc=0.05, mc=0.25), 0.01, 2e-5, 10_000),
+                     (f"3b_flow_round{r}", "flow", W(fvs=1, fs=1, fc=0.02), 0.01, 2e-5, 30_000)]
     assert depth != expected[0][2]
     assert _table(c.stages) == expected
     assert (c.data.source, c.data.height, c.data.width, c.data.batch_size, c.data.stereo) == ("kitti", 256, 832, 4, True)
     assert (c.model.depth_width, c.model.motion_width, c.model.flow_width) == (1.0, 1.0, 1.0)
     assert c.reprojection == "inside_mean" and c.fc_region == "occluded" and c.flow_scales is None
-    assert c.stereo_weights == [4.0, 10.0, 1.0]
+    assert c.stereo_weights == cfg.StereoWeights(cvs=4.0, cs=10.0, lr=1.0)
 
 
 def _default_stages(steps):
     # Algorithm 1 shortened, with its documented departures: lambda_ds 0.01, lambda_mc 0, and every flow
     # stage at lr 2e-3; lambda_fc is the paper's 0.005.
     s1, s2, s3a, s3b = steps
-    return [(NAMES[0], KINDS[0], [1, 0, 0.01, 0, 0, 0, 0], 0.0, 2e-4, s1),
-            (NAMES[1], KINDS[1], [0, 1, 0, 1, 0, 0, 0], 0.0, 2e-3, s2),
-            (NAMES[2], KINDS[2], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, s3a),
-            (NAMES[3], KINDS[3], [0, 1, 0, 1, 0, 0, 0.005], 0.01, 2e-3, s3b),
-            (NAMES[4], KINDS[4], [1, 0, 0.01, 0, 0.05, 0, 0], 0.01, 2e-5, s3a),
-            (NAMES[5], KINDS[5], [0, 1, 0, 1, 0, 0, 0.005], 0.01, 2e-3, s3b)]
+    return [(NAMES[0], KINDS[0], W(dvs=1, ds=0.01), 0.0, 2e-4, s1),
+            (NAMES[1], KINDS[1], W(fvs=1, fs=1), 0.0, 2e-3, s2),
+            (NAMES[2], KINDS[2], W(dvs=1, ds=0.01, dc=0.05), 0.01, 2e-5, s3a),
+            (NAMES[3], KINDS[3], W(fvs=1, fs=1, fc=0.005), 0.01, 2e-3, s3b),
+            (NAMES[4], KINDS[4], W(dvs=1, ds=0.01, dc=0.05), 0.01, 2e-5, s3a),
+            (NAMES[5], KINDS[5], W(fvs=1, fs=1, fc=0.005), 0.01, 2e-3, s3b)]
 
 
 def test_default_preset_as_configured():
     c = cfg.preset("default")
     assert _table(c.stages) == _default_stages((2200, 2000, 70, 500))
     assert c.reprojection == "min" and c.fc_region == "occluded" and c.flow_scales == 1
-    assert c.stereo_weights == [4.0, 0.1, 1.0] and c.data.batch_size == 4
+    assert c.stereo_weights == cfg.StereoWeights(cvs=4.0, cs=0.1, lr=1.0) and c.data.batch_size == 4
     stereo = cfg.with_stereo(cfg.preset("default"))
     assert (stereo.data.stereo, stereo.model.max_disp, stereo.model.min_disp) == (True, 0.3, 0.0)
 
@@ -98,10 +99,10 @@ def test_loss_weights_default_to_the_paper_stereo_weights():
 @pytest.mark.parametrize("index", range(6))
 def test_stage_weights_add_the_stereo_terms_to_depth_stages_only(index):
     c = cfg.preset("kitti-stereo")
-    c.stereo_weights = [3.0, 7.0, 0.5]
+    c.stereo_weights = cfg.StereoWeights(cvs=3.0, cs=7.0, lr=0.5)
     stage = c.stages[index]
     w = train_module.stage_weights(stage, c)
-    assert [w.dvs, w.fvs, w.ds, w.fs, w.dc, w.mc, w.fc] == stage.lambdas
+    assert W(w.dvs, w.fvs, w.ds, w.fs, w.dc, w.mc, w.fc) == stage.weights
     assert (w.cvs, w.cs, w.lr) == ((3.0, 7.0, 0.5) if stage.train == "depth_motion" else (0, 0, 0))
 
 

@@ -14,7 +14,8 @@ from epc import eval as cli
 from epc.data import io
 from epc.protocols import checkpoint as ckpt
 from epc.training import train
-from test_data_loaders import DATE, DRIVE, data
+from kitti_cases import fake_kitti_raw, split_of, textured
+from test_data_loaders import DATE, data
 from test_train import tiny_config
 
 
@@ -23,12 +24,6 @@ def run_dir(tmp_path_factory):
     path = tmp_path_factory.mktemp("run")
     train(tiny_config(steps=1), str(path), progress=False)
     return str(path)
-
-
-def textured(path, seed, size):
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    img = np.random.default_rng(seed).integers(0, 255, (*size, 3), dtype=np.uint8)
-    assert cv2.imwrite(str(path), cv2.GaussianBlur(img, (5, 5), 2))
 
 
 def run(capsys, argv):
@@ -152,19 +147,9 @@ def test_make3d(run_dir, tmp_path, capsys):
 @pytest.mark.parametrize("root_flag", ["--data-root", "--gt"])
 def test_depth_eigen_from_velodyne(root_flag, run_dir, tmp_path, capsys, monkeypatch):
     root = tmp_path / "raw"
-    os.makedirs(root / DATE)
-    for fn in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
-        shutil.copy(data("kitti_raw_2011_09_26_calib", DATE, fn), root / DATE)
-    rng = np.random.default_rng(0)
-    for n in range(3):
-        textured(root / DATE / DRIVE / "image_02" / "data" / f"{n:010d}.png", n, (375, 1242))
-        pts = np.c_[rng.uniform(2, 50, 4000), rng.uniform(-10, 10, 4000), rng.uniform(-1.5, 1, 4000),
-                    np.ones(4000)].astype(np.float32)
-        velo = root / DATE / DRIVE / "velodyne_points" / "data" / f"{n:010d}.bin"
-        os.makedirs(velo.parent, exist_ok=True)
-        pts.tofile(velo)
+    fake_kitti_raw(root)
     split = tmp_path / "split.txt"
-    split.write_text("".join(f"{DATE}/{DRIVE}/image_02/data/{n:010d}.png\n" for n in (0, 2)))   # edges: repeat
+    split_of(split, (0, 2))   # edges: repeat
     out = tmp_path / "depth.json"
     if root_flag == "--data-root":   # one command: the shipped Eigen test list, here standing for the 697 frames
         asked = []

@@ -441,8 +441,9 @@ def test_cli_flow_end_to_end_on_devkit_demo(tmp_path):
 
 
 def test_cli_errors_name_the_file_and_unavailable_modes(tmp_path, capsys):
-    assert cli.main(["synthetic"]) == 2
-    assert "--checkpoint RUN_DIR" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["synthetic"])
+    assert "required: --checkpoint" in capsys.readouterr().err
     assert cli.main(["synthetic", "--checkpoint", str(tmp_path / "no_run")]) == 2
     assert "no checkpoint" in capsys.readouterr().err
     with pytest.raises(SystemExit):

@@ -4,13 +4,15 @@ whose depth is bitwise the run's, and Networks.depth_of_image takes an image of 
 import json
 import os
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 import epc
 from epc import config as cfg
-from epc import export
+from epc import eval as eval_cli
+from epc import export, predict
 from epc.runs import load_networks, load_weights, save_weights
 from epc.training import train
 
@@ -42,7 +44,11 @@ def test_export_writes_weights_that_load_without_pickled_code(run_dir, tmp_path,
         assert all(torch.equal(state["networks"][name][k], v) for k, v in saved.items())
     assert json.loads(state["config"]) == checkpoint["config"]
     # The file holds neither the optimizer nor random states; the checkpoint itself is refused by weights_only.
-    assert set(state) == {"format", "config", "networks"}
+    assert set(state) == {"format", "config", "mask_rule", "networks"}
+    stage = checkpoint["config"]["stages"][-1]["name"]
+    calibrated = checkpoint["results"]["stages"][stage]["segmentation_calibrated"]
+    assert json.loads(state["mask_rule"]) == {"statistic": checkpoint["config"]["segmentation_statistic"],
+                                              "threshold": calibrated["threshold"], "scale": calibrated["scale"]}
     with pytest.raises(Exception):
         torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
 
@@ -125,3 +131,28 @@ def test_bad_inputs_are_named(run_dir, tmp_path, capsys):
     with pytest.raises(SystemExit):
         export.main([str(tmp_path / "no_run")])
     assert "no_run" in capsys.readouterr().err
+
+
+def test_weights_go_wherever_a_run_does_with_its_numbers(run_dir, tmp_path):
+    """epc.eval synthetic and epc.predict on the exported weights.pt give the run's numbers, to every digit."""
+    weights = str(tmp_path / "weights.pt")
+    assert export.main([run_dir, "--out", weights]) == 0
+    results = []
+    for source in (run_dir, weights):
+        out = tmp_path / f"eval_{len(results)}.json"
+        assert eval_cli.main(["synthetic", "--checkpoint", source, "--json", str(out)]) == 0
+        results.append(json.loads(out.read_text()))
+    assert {k: v for k, v in results[0].items() if k != "protocol"} == \
+        {k: v for k, v in results[1].items() if k != "protocol"}
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        cv2.imwrite(str(frames / f"{k}.png"), rng.integers(0, 255, (40, 70, 3), dtype=np.uint8))
+    for n, source in enumerate((run_dir, weights)):
+        assert predict.main(["--no-progress", "--checkpoint", source, "--input", str(frames),
+                             "--out", str(tmp_path / f"pred_{n}")]) == 0
+    for folder, name in (("depth", "1.npy"), ("flow", "1.npy"), ("moving", "1_mask.npy")):
+        assert np.array_equal(np.load(tmp_path / "pred_0" / folder / name), np.load(tmp_path / "pred_1" / folder / name))
+    meta = [json.loads((tmp_path / f"pred_{n}" / "meta.json").read_text()) for n in range(2)]
+    assert meta[0]["moving_mask"] == meta[1]["moving_mask"] and meta[0]["moving_mask_source"].startswith("calibrated")

@@ -1,6 +1,7 @@
 """The package's layers import one way: the command lines on top, then the run machinery, then
-the method and its metrics, then geometry, pictures and data. Read from the source: every import
-statement of every module (function-level ones too), so a lazy import cannot hide a circle."""
+the method and its metrics, then the configuration, geometry, pictures and data. Read from the
+source: every import statement of every module (function-level ones too), so a lazy import cannot
+hide a circle."""
 import ast
 import os
 import sys
@@ -11,9 +12,9 @@ ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
 
 # Lower layers first; a module may import its own layer and the ones below, never above.
 LAYERS = [
-    ("foundation", ["epc.geometry", "epc.visualize", "epc.progress", "epc.data"]),
+    ("foundation", ["epc.atomic", "epc.config", "epc.geometry", "epc.visualize", "epc.progress", "epc.data"]),
     ("method", ["epc.models", "epc.hmp", "epc.losses", "epc.metrics"]),
-    ("runs", ["epc.config", "epc.runs", "epc.training", "epc.protocols", "epc.prediction", "epc.profiling"]),
+    ("runs", ["epc.runs", "epc.training", "epc.protocols", "epc.prediction", "epc.profiling"]),
     ("command lines", ["epc.train", "epc.eval", "epc.predict", "epc.bench", "epc.export"]),
 ]
 COMMAND_LINES = dict(LAYERS)["command lines"]
@@ -117,3 +118,32 @@ def test_the_checks_see_a_bad_import(case, monkeypatch):
         monkeypatch.setattr(sys.modules[__name__], "GRAPH", bad)
         with pytest.raises(AssertionError, match="epc.geometry -> epc.visualize -> epc.geometry"):
             test_no_import_circle()
+
+
+MAX_FUNCTION_LINES = 80
+
+
+def long_functions(paths):
+    """'module.function: N lines' of every function (methods and nested ones too) longer than
+    MAX_FUNCTION_LINES, from its def line to its last."""
+    found = []
+    for module, path in paths:
+        for node in ast.walk(ast.parse(open(path).read(), path)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = node.end_lineno - node.lineno + 1
+                if length > MAX_FUNCTION_LINES:
+                    found.append(f"{module}.{node.name}: {length} lines")
+    return found
+
+
+def test_no_function_is_longer_than_80_lines():
+    ops = os.path.join(os.path.dirname(ROOT), "epc_ops")
+    paths = list(MODULES.items()) + [(f"epc_ops.{f[:-3]}", os.path.join(ops, f))
+                                     for f in sorted(os.listdir(ops)) if f.endswith(".py")]
+    assert long_functions(paths) == []
+
+
+def test_the_length_check_sees_a_long_function(tmp_path):
+    path = tmp_path / "long.py"
+    path.write_text("def long():\n" + "    x = 1\n" * MAX_FUNCTION_LINES + "\n\ndef short():\n    pass\n")
+    assert long_functions([("long", str(path))]) == [f"long.long: {MAX_FUNCTION_LINES + 1} lines"]

@@ -15,7 +15,7 @@ import torch
 
 import epc_ops.reference
 from epc import config as cfg
-from epc.data.other import footage_snippets
+from epc.data.footage import footage_snippets
 from epc.training import train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

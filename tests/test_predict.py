@@ -126,7 +126,7 @@ def test_single_image_writes_depth_only(checkpoint, tmp_path, capsys):
     out = tmp_path / "out"
     image = os.path.join(KITTI_PAIR, "frame1.png")
     assert run_main(["--checkpoint", checkpoint, "--input", image, "--out", out, "--fov", "90"]) == 0
-    assert sorted(os.listdir(out)) == ["depth"]
+    assert sorted(os.listdir(out)) == ["depth", "meta.json"]
     assert sorted(os.listdir(out / "depth")) == ["frame1.npy", "frame1.png"]
     assert np.load(out / "depth" / "frame1.npy").shape == cv2.imread(image).shape[:2]
     assert "depth only" in capsys.readouterr().out
@@ -330,11 +330,15 @@ def test_the_moving_mask_is_the_norm_of_m_d_over_the_threshold(checkpoint, tmp_p
         ones = torch.ones(B, 1, h, w)
         return ParsedMotion(ones, 0.9 * ones, dynamic, dynamic, torch.zeros(B, 2, h, w), ones, ones)
 
-    monkeypatch.setattr(prediction, "parse_motion", known_parse)
+    from epc import hmp
+
+    monkeypatch.setattr(prediction, "parse_motion", known_parse)   # V and S
+    monkeypatch.setattr(hmp, "parse_motion", known_parse)          # the mask's rule
     frames = write_frames(tmp_path / "frames", ["0.png", "1.png"])
     out = tmp_path / "out"
     assert run_main(["--checkpoint", checkpoint, "--input", frames, "--out", out, "--moving-threshold", "3"]) == 0
     image = cv2.imread(str(frames / "0.png"))
     tinted = (cv2.imread(str(out / "moving" / "0_mask.png")) != image).any(2)
     assert tinted[:, :32].all() and not tinted[:, 32:].any()
+    assert np.array_equal(np.load(out / "moving" / "0_mask.npy"), tinted)
     assert (cv2.imread(str(out / "moving" / "0.png")) != image).any(2).all()   # S itself everywhere

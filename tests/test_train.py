@@ -196,7 +196,13 @@ def test_unreadable_checkpoint_is_refused_naming_the_file(tmp_path):
     ("stages.0.lr=0", "learning rate must be > 0"),
     ("stages.2.lr=fast", "stages.2.lr must be a number, got 'fast'"),
     ("stages.1.train=pose", "train must be one of"),
-    ("stages.0.lambdas=[1,0,1]", "lambdas must be 7 finite numbers"),
+    ("stages.0.weights.ds=-0.01", "stages.0.weights.ds (stage '1_depth_motion') must be a finite number >= 0"),
+    ("stages.2_flow.weights.fc=NaN", "stages.1.weights.fc (stage '2_flow') must be a finite number >= 0"),
+    ("stages.0.weights.dvs=abc", "stages.0.weights.dvs must be a number, got 'abc'"),
+    ("stages.0.lambdas=[1,0,1,0,0,0,0]", "a stage's loss weights go by name, e.g. stages.0.weights.ds=0.01"),
+    ("stages.0.weights=[1,0,1,0,0,0,0]", "set its fields one by one, stages.0.weights.<field>=value"),
+    ("stereo_weights.cs=-1", "stereo_weights.cs must be a finite number >= 0"),
+    ("stereo_weights=[4,10,1]", "the fields: cvs, cs, lr"),
     ("stages.9.steps=1", "no stage '9'; the stages are 0 = '1_depth_motion', 1 = '2_flow'"),
     ("stages.4_flow.steps=1", "no stage '4_flow'"),
     ("precision=fp16", "precision must be one of"),
@@ -223,7 +229,7 @@ def test_stages_can_be_set_by_name():
 
 @pytest.mark.parametrize("text, message", [
     ("data: [1, 2]\n", "data must be a mapping"),
-    ("stages:\n  - name: x\n    train: flow\n", "stages[0] lacks ['lambdas', 'alpha_s', 'lr', 'steps']"),
+    ("stages:\n  - name: x\n    train: flow\n", "stages[0] lacks ['weights', 'alpha_s', 'lr', 'steps']"),
     ("data: {height: 96\n", "not valid YAML"),
 ])
 def test_bad_configuration_file_names_the_file(tmp_path, text, message):
@@ -257,8 +263,10 @@ def test_yaml_config_and_overrides(tmp_path):
     c = cfg.load(str(tmp_path / "run.yaml"))
     assert (c.seed, c.data.height, c.data.width, c.precision) == (3, 96, 320, "bf16")
     assert c.stages[0].name == "1_depth_motion"     # unspecified fields keep the defaults
-    cfg.apply_override(c, "stages.2.lambdas=[1,0,1,0,0.1,0.2,0]")
-    assert c.stages[2].lambdas[4] == 0.1
+    cfg.apply_override(c, "stages.2.weights.dc=0.1")
+    cfg.apply_override(c, "stages.2_flow.weights.fc=0.02")
+    assert c.stages[2].weights == cfg.StageWeights(dvs=1, ds=0.01, dc=0.1)
+    assert c.stages[1].weights.fc == 0.02 and c.stages[4].weights.dc == 0.05   # that stage only
 
 
 def test_kitti_presets_follow_the_paper():
@@ -266,10 +274,13 @@ def test_kitti_presets_follow_the_paper():
     assert (mono.data.height, mono.data.width, mono.data.batch_size) == (256, 832, 4)
     assert [s.steps for s in mono.stages] == [180_000, 100_000, 10_000, 30_000, 10_000, 30_000]
     assert [s.lr for s in mono.stages] == [2e-4, 2e-4, 2e-5, 2e-5, 2e-5, 2e-5]
-    assert mono.stages[2].lambdas == [1, 0, 1, 0, 0.05, 0.25, 0] and mono.stages[3].lambdas[6] == 0.005
-    assert stereo.stages[0].steps == 145_000 and stereo.stages[0].lambdas[0] == 2.5 and stereo.stages[3].lambdas[6] == 0.02
+    assert mono.stages[2].weights == cfg.StageWeights(dvs=1, ds=1, dc=0.05, mc=0.25)
+    assert mono.stages[3].weights.fc == 0.005
+    assert stereo.stages[0].steps == 145_000 and stereo.stages[0].weights.dvs == 2.5
+    assert stereo.stages[3].weights.fc == 0.02
     assert stereo.data.stereo and mono.stages[2].alpha_s == 0.01 and mono.stages[0].alpha_s == 0
-    assert mono.stages[0].lambdas == [1, 0, 1, 0, 0, 0, 0] and mono.reprojection == stereo.reprojection == "inside_mean"
+    assert mono.stages[0].weights == cfg.StageWeights(dvs=1, ds=1)
+    assert mono.reprojection == stereo.reprojection == "inside_mean"
     assert mono.model.flow_cost == stereo.model.flow_cost == "dot"   # PWC-Net's correlation
 
 
@@ -281,8 +292,9 @@ def test_default_run_departs_from_the_paper_only_where_measured():
     c = cfg.preset("default")
     assert c.reprojection == "min" and c.fc_region == "occluded" and c.model.flow_cost == "cosine"
     assert c.flow_scales == 1
-    assert [s.lambdas for s in c.stages[:4]] == [[1, 0, 0.01, 0, 0, 0, 0], [0, 1, 0, 1, 0, 0, 0],
-                                                 [1, 0, 0.01, 0, 0.05, 0, 0], [0, 1, 0, 1, 0, 0, 0.005]]
+    W = cfg.StageWeights
+    assert [s.weights for s in c.stages[:4]] == [W(dvs=1, ds=0.01), W(fvs=1, fs=1), W(dvs=1, ds=0.01, dc=0.05),
+                                                 W(fvs=1, fs=1, fc=0.005)]
     assert [s.lr for s in c.stages] == [2e-4, 2e-3, 2e-5, 2e-3, 2e-5, 2e-3]
     assert [s.alpha_s for s in c.stages] == [0, 0, 0.01, 0.01, 0.01, 0.01]
 
@@ -313,8 +325,12 @@ def test_eval_cli_scores_a_trained_run(tmp_path, capsys):
     assert eval_cli.main(["synthetic", "--checkpoint", str(tmp_path / "run"), "--json", str(tmp_path / "e.json")]) == 0
     result = json.loads((tmp_path / "e.json").read_text())
     saved = json.loads((tmp_path / "run" / "eval.json").read_text())
-    assert result["metrics"]["depth.abs_rel"] == pytest.approx(saved["depth"]["abs_rel"])
-    assert result["metrics"]["baseline.flow.epe_all"] == pytest.approx(saved["baselines"]["flow"]["epe_all"])
+    # One layout: the tasks, the baselines and the protocol as in eval.json, the same numbers.
+    for task in ("depth", "flow", "rigid_flow", "odometry", "segmentation", "segmentation_calibrated", "baselines"):
+        assert result[task] == saved[task], task
+    assert saved["protocol"].items() <= result["protocol"].items()
+    printed = capsys.readouterr().out
+    assert "depth.abs_rel" in printed and "baselines.flow.epe_all" in printed
 
 
 def test_non_finite_gradients_stop_fp32_and_are_skipped_in_bf16(monkeypatch, tmp_path):

@@ -8,9 +8,15 @@ original resolution under named keys (epc.data.kitti's module docstring has the 
 Missing files raise FileNotFoundError, corrupt ones epc.data.io.DataFileError; skip_bad=True
 drops such samples when the dataset is built (counted in ``skipped``, reasons in
 ``skipped_reasons``) and warns.
+
+Default intrinsics: where a dataset stores none and no K is given, K comes from a horizontal
+field of view (DEFAULT_FOV_DEG = 75 degrees): fx = fy = W / (2 tan(fov / 2)), cx = W / 2,
+cy = H / 2, for the stored image size W x H (then scaled with the image as usual).
 """
+import math
 import os
 import warnings
+from collections.abc import Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -20,7 +26,10 @@ from numpy.typing import ArrayLike
 from .. import geometry
 from . import io
 
-__all__ = ["scale_intrinsics_to_size", "resize_image", "to_chw", "to_map", "SnippetDataset"]
+__all__ = ["scale_intrinsics_to_size", "resize_image", "to_chw", "to_map", "stack_samples", "DEFAULT_FOV_DEG",
+           "intrinsics_from_fov", "FovDefaultIntrinsics", "SnippetDataset"]
+
+DEFAULT_FOV_DEG = 75.0
 
 
 def scale_intrinsics_to_size(K: np.ndarray | torch.Tensor, orig_size: tuple[int, int],
@@ -54,6 +63,36 @@ def to_map(a: ArrayLike, dtype: torch.dtype | None = None) -> torch.Tensor:
         a = a[..., None]
     t = to_chw(a)
     return t if dtype is None else t.to(dtype)
+
+
+def stack_samples(items: Sequence[Mapping[str, torch.Tensor]], keys: Iterable[str] | None = None
+                  ) -> dict[str, torch.Tensor]:
+    """A batch of samples: each key's tensors stacked on a new first axis (the keys of the first
+    sample, or ``keys`` only)."""
+    return {k: torch.stack([it[k] for it in items]) for k in (items[0] if keys is None else keys)}
+
+
+def intrinsics_from_fov(width: float, height: float, fov_deg: float = DEFAULT_FOV_DEG) -> np.ndarray:
+    """K (3, 3) float64 of a pinhole camera with square pixels and horizontal field of view
+    fov_deg: fx = fy = W / (2 tan(fov / 2)), cx = W / 2, cy = H / 2."""
+    if not 0 < fov_deg < 180:
+        raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
+    f = width / (2.0 * math.tan(math.radians(fov_deg) / 2.0))
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+class FovDefaultIntrinsics:
+    """Mixin of the loaders whose files may hold no intrinsics: K from the user, else from the
+    field of view of the stored image size."""
+
+    def _init_intrinsics(self, K, fov_deg):
+        self.user_K = None if K is None else np.asarray(K, dtype=np.float64)
+        self.fov_deg = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
+
+    def _default_K(self, orig_size, entry):
+        if self.user_K is not None:
+            return self.user_K
+        return intrinsics_from_fov(orig_size[1], orig_size[0], self.fov_deg)
 
 
 class SnippetDataset(torch.utils.data.Dataset):

@@ -38,6 +38,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 import torch
 
+from ..atomic import atomic_write
 from . import io
 from .base import SnippetDataset, to_map
 
@@ -323,9 +324,7 @@ class KittiRawSnippets(SnippetDataset):
                                          image_size=(W0, H0), depth=self.depth)
         if cache:
             os.makedirs(self.depth_cache_dir, exist_ok=True)
-            tmp = f"{cache}.{os.getpid()}.tmp.npz"
-            np.savez_compressed(tmp, depth=depth.astype(np.float32))
-            os.replace(tmp, cache)
+            atomic_write(cache, lambda f: np.savez_compressed(f, depth=depth.astype(np.float32)))
         return depth
 
 

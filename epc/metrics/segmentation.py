@@ -2,18 +2,20 @@
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..config import SEGMENTATION_STATISTIC_NAMES
 from .common import _mask, _np, _same_shape
 
 # ||M_d|| above which the HMP marks a pixel as moving, one per protocol (docs/evaluation.md).
 KITTI_MOVING_THRESHOLD = 3.0       # the paper's M_d > 3; depth scaled to metres by disp_occ_0 where it exists
 SYNTHETIC_MOVING_THRESHOLD = 0.5   # metres per frame (the synthetic world's cars move 0.2-1.8 m a frame)
 # What a calibrated moving mask may threshold, per pixel, from the HMP of (t, t+1)
-# (epc.protocols.synthetic.motion_statistics computes them).
-SEGMENTATION_STATISTICS = {
+# (epc.protocols.synthetic.motion_statistics computes them), in the configuration's order.
+_STATISTIC_DESCRIPTIONS = {
     "motion": "||M_d||, metres per frame (the paper's)",
     "motion_over_depth": "||M_d|| / D_t (scale-free)",
     "flow_residual": "|F - rigid flow| / max(|rigid flow|, 1 px) (2D, relative)",
 }
+SEGMENTATION_STATISTICS = {name: _STATISTIC_DESCRIPTIONS[name] for name in SEGMENTATION_STATISTIC_NAMES}
 
 class ConfusionMatrix:
     """Confusion matrix accumulated over images; rows = GT class, columns = predicted class.

@@ -1,8 +1,7 @@
 """The networks of a trained run on a benchmark's frames (``python -m epc.eval TASK --checkpoint RUN``):
 each adapter runs them at the network size and returns predictions at the ground truth's size, for
-the same scoring code as prediction files. ``nets`` is an epc.runs.Networks; ``args`` the task's
-options (epc.eval's)."""
-import argparse
+the same scoring code as prediction files. ``nets`` is an epc.runs.Networks; ``gt`` / ``root`` the
+benchmark folder that holds both the ground truth and the input frames."""
 import os
 import warnings
 from collections.abc import Callable, Iterator, Mapping
@@ -16,7 +15,8 @@ from .. import metrics as ev
 from ..data import io
 from ..data.base import SnippetDataset, resize_image, to_chw
 from ..data.kitti import KittiFlow, KittiOdometry, KittiRawSnippets, split_path
-from ..data.other import Make3D, Sintel
+from ..data.make3d import Make3D
+from ..data.sintel import Sintel
 from ..hmp import ParsedMotion, parse_motion
 from ..runs import Networks, resize_map
 from .files import EvalInputError, require
@@ -33,44 +33,56 @@ def samples_by_name(ds: SnippetDataset, suffix: str = "") -> Callable[[str], dic
     return get
 
 
-def kitti_flow_samples(args: argparse.Namespace, nets: Networks, need_K: bool) -> Callable[[str], dict[str, Any]]:
-    """KittiFlow of --gt at the network size (flow needs no intrinsics: identity K without calib)."""
-    calib = any(os.path.isdir(os.path.join(args.gt, d)) for d in ("calib_cam_to_cam", "calib"))
-    return samples_by_name(KittiFlow(args.gt, *nets.size, K=None if calib or need_K else np.eye(3)), "_10")
+def kitti_flow_samples(gt: str, nets: Networks, need_K: bool) -> Callable[[str], dict[str, Any]]:
+    """KittiFlow of the KITTI folder gt at the network size (flow needs no intrinsics: identity K
+    without calib)."""
+    calib = any(os.path.isdir(os.path.join(gt, d)) for d in ("calib_cam_to_cam", "calib"))
+    return samples_by_name(KittiFlow(gt, *nets.size, K=None if calib or need_K else np.eye(3)), "_10")
 
 
-def flow_predictor(args: argparse.Namespace, nets: Networks) -> Callable[[str, tuple[int, int]], np.ndarray]:
-    """stem, GT size -> flow (H, W, 2) of the flow network on (frame t, t+1), upsampled with vector scaling."""
-    if args.benchmark == "sintel":
-        root = os.path.normpath(args.gt)
+def flow_predictor(gt: str, nets: Networks, *, benchmark: str = "kitti2015", sintel_pass: str = "final"
+                   ) -> Callable[[str, tuple[int, int]], np.ndarray]:
+    """stem, GT size -> flow (H, W, 2) of the flow network on (frame t, t+1), upsampled with vector scaling.
+
+    gt: the KITTI folder (image_2/, flow_occ/, ...) or Sintel's training/ (flow/, final/, clean/).
+    benchmark: "kitti2015", "kitti2012" or "sintel".
+    sintel_pass: Sintel only, the rendering pass whose frames are fed, "final" or "clean"."""
+    if benchmark == "sintel":
+        root = os.path.normpath(gt)
         with warnings.catch_warnings():  # frames without flow GT are left out; the GT files drive the loop
             warnings.simplefilter("ignore")
-            ds = Sintel(os.path.dirname(root), *nets.size, pass_name=args.sintel_pass,
+            ds = Sintel(os.path.dirname(root), *nets.size, pass_name=sintel_pass,
                         split=os.path.basename(root), skip_bad=True)
         get = samples_by_name(ds)
     else:
-        get = kitti_flow_samples(args, nets, need_K=False)
+        get = kitti_flow_samples(gt, nets, need_K=False)
     return lambda stem, size: nets.flow_at(get(stem), size)
 
 
-def depth_pairs(args: argparse.Namespace, nets: Networks) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
-    """(name, gt depth, predicted depth at the network size) on KITTI raw frames (Velodyne GT)."""
-    split = args.split_file or split_path("eigen", "test_files.txt")
-    ds = KittiRawSnippets(require(args.gt, "folder"), split, *nets.size, cameras=(2,), edge="repeat",
-                          with_depth_gt=True, depth_cache_dir=args.gt_cache or None)
+def depth_pairs(root: str, nets: Networks, *, split_file: str | None = None, gt_cache: str | None = None
+                ) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
+    """(name, gt depth, predicted depth at the network size) on KITTI raw frames (Velodyne GT).
+
+    root: the KITTI raw root (DATE/calib_*.txt, DATE/DRIVE_sync/image_02/, velodyne_points/).
+    split_file: the frame list (default the shipped Eigen test list, eigen/test_files.txt).
+    gt_cache: a folder where the GT depth maps made from the scans are cached (None: no cache)."""
+    split = split_file or split_path("eigen", "test_files.txt")
+    ds = KittiRawSnippets(require(root, "folder"), split, *nets.size, cameras=(2,), edge="repeat",
+                          with_depth_gt=True, depth_cache_dir=gt_cache or None)
     if not len(ds):
-        raise EvalInputError(f"{split}: no frame of the split found under {args.gt}")
+        raise EvalInputError(f"{split}: no frame of the split found under {root}")
     for i, name in enumerate(ds.names):
         s = ds[i]
         yield name, s["depth_gt"][0].double().numpy(), nets.depth(s["target"])[0, 0].double().numpy()
 
 
-def trajectory(args: argparse.Namespace, nets: Networks, seq: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(gt poses, frame ids, chained MotionNet poses) of one KITTI odometry sequence."""
-    pose_path = require(os.path.join(args.gt, "poses", f"{seq}.txt"))
-    ds = KittiOdometry(args.gt, [seq], *nets.size)
+def trajectory(root: str, nets: Networks, seq: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(gt poses, frame ids, chained MotionNet poses) of one sequence of the KITTI odometry root
+    (sequences/NN/image_2/, poses/NN.txt)."""
+    pose_path = require(os.path.join(root, "poses", f"{seq}.txt"))
+    ds = KittiOdometry(root, [seq], *nets.size)
     if not len(ds):
-        raise EvalInputError(f"{args.gt}/sequences/{seq}: fewer than 3 frames")
+        raise EvalInputError(f"{root}/sequences/{seq}: fewer than 3 frames")
     est = nets.trajectory(ds[i] for i in range(len(ds)))
     first = int(ds[0]["frame_index"]) - 1
     return io.read_kitti_poses(pose_path), np.arange(first, first + len(est)), est
@@ -88,11 +100,14 @@ def parse_frame_pair(nets: Networks, s: Mapping[str, Any], scale: float | None =
     return depth * k, fw, parse_motion(depth[:1] * k, depth[1:] * k, fw, bw, s["K"][None], T, 0.0)
 
 
-def moving_predictor(args: argparse.Namespace, nets: Networks
+def moving_predictor(gt: str, nets: Networks, *, moving_threshold: float = ev.KITTI_MOVING_THRESHOLD
                      ) -> Callable[[str, tuple[int, int]], tuple[np.ndarray, float | None]]:
-    """stem, GT size -> (moving mask (H, W) bool, depth scale): HMP ||M_d|| > --moving-threshold of frame t
-    against t+1, depth and pose median-scaled to the depth of disp_occ_0 (f * 0.54 m / d) where there."""
-    get = kitti_flow_samples(args, nets, need_K=True)
+    """stem, GT size -> (moving mask (H, W) bool, depth scale): HMP ||M_d|| > moving_threshold of frame t
+    against t+1, depth and pose median-scaled to the depth of disp_occ_0 (f * 0.54 m / d) where there.
+
+    gt: the KITTI 2015 training folder (image_2/, calib_cam_to_cam/, disp_occ_0/ optional).
+    moving_threshold: metres where disp_occ_0 gives the scale, else the network's depth units."""
+    get = kitti_flow_samples(gt, nets, need_K=True)
 
     def predict(stem, size):
         s = get(stem)
@@ -106,7 +121,7 @@ def moving_predictor(args: argparse.Namespace, nets: Networks
             if valid.any():
                 scale = float(np.median(gt[valid]) / np.median(resize_map(depth[0], (H0, W0))[valid]))
         parsed = parse_frame_pair(nets, s, scale)[2]
-        m = parsed.moving(args.moving_threshold)[0, 0].numpy().astype(np.uint8)
+        m = parsed.moving(moving_threshold)[0, 0].numpy().astype(np.uint8)
         return cv2.resize(m, (W0, H0), interpolation=cv2.INTER_NEAREST) > 0, scale
     return predict
 
@@ -117,10 +132,11 @@ MONO_SCENEFLOW = ("disp0 = f b / (k D_t); disp1 = f b / (k D1) with D1 the depth
                   f"b = {ev.KITTI_BASELINE} m); flow = the flow network, upsampled with vector scaling")
 
 
-def sceneflow_predictor(args: argparse.Namespace, nets: Networks
+def sceneflow_predictor(gt: str, nets: Networks
                         ) -> Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """stem, disp_occ_0 -> (disp0, disp1, flow) at the GT size, as MONO_SCENEFLOW says."""
-    get = kitti_flow_samples(args, nets, need_K=True)
+    """stem, disp_occ_0 -> (disp0, disp1, flow) at the GT size, as MONO_SCENEFLOW says; gt is the KITTI
+    2015 training folder (image_2/, calib_cam_to_cam/, disp_occ_0/)."""
+    get = kitti_flow_samples(gt, nets, need_K=True)
 
     def predict(stem, disp0_gt):
         s = get(stem)
@@ -133,9 +149,9 @@ def sceneflow_predictor(args: argparse.Namespace, nets: Networks
     return predict
 
 
-def make3d_pairs(args: argparse.Namespace, nets: Networks) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
+def make3d_pairs(root: str, nets: Networks) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
     """(name, GT grid, depth of the 2:1 centre crop) on root/Test134 + root/Gridlaserdata (needs scipy)."""
-    ds = Make3D(require(args.gt, "folder"), None, None)
+    ds = Make3D(require(root, "folder"), None, None)
     for i, name in enumerate(ds.names):
         s = ds[i]
         crop = ev.make3d_crop_image(s["target"].permute(1, 2, 0).numpy())

@@ -20,6 +20,11 @@ benchmarks) and the trivial baselines beside them.
   finite 1000 m that travels with the camera, so even the true depth, flow and
   pose give it ||M_d|| = the camera's step (about 1 m), and a perfect predictor
   would mark it moving.
+- segmentation_calibrated: the moving mask a user gets without ground truth
+  (epc.hmp.MovingMaskRule, which epc.predict applies): the configured statistic
+  of the HMP, the depth and translation scaled by one number for the run (the
+  validation worlds' median gt / pred; 1 for a stereo run), above the threshold
+  with the best mIoU on the validation worlds.
 """
 import math
 from collections.abc import Sequence
@@ -32,9 +37,10 @@ import epc_ops
 
 from .. import metrics
 from ..metrics import SEGMENTATION_STATISTICS
-from ..geometry import interpolate_transform, invert_transform
+from ..geometry import chain_poses, interpolate_transform, invert_transform
+from ..data.base import stack_samples
 from ..data.synthetic import SyntheticSnippets
-from ..hmp import channel_norm, parse_motion
+from ..hmp import MovingMaskRule, motion_statistic, scaled_inputs
 from ..runs import Networks
 
 DEPTH_CAP = 80.0
@@ -55,7 +61,10 @@ def protocol(metric_depth: bool = False, statistic: str = "motion") -> dict[str,
             "segmentation_depth": "metric" if metric_depth else "median_scaled",
             "segmentation_calibrated": f"HMP {SEGMENTATION_STATISTICS[statistic]} > the threshold with the highest "
                                        "mIoU on the validation worlds (apart from the training and the held-out "
-                                       "ones; 100 candidates, the statistic's quantiles 0.5-0.999 there)",
+                                       "ones; 100 candidates, the statistic's quantiles 0.5-0.999 there), the depth "
+                                       "and translation times one scale for the run, "
+                                       + ("1 (metric depth)" if metric_depth else "the validation worlds' median "
+                                          "gt / pred") + ": no held-out ground truth, the rule epc.predict draws",
             "moving_threshold": metrics.SYNTHETIC_MOVING_THRESHOLD}
 
 
@@ -79,17 +88,7 @@ def moving_mask(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.
     """The protocol's moving mask of one frame, (H, W) bool: the HMP's ||M_d|| > threshold of metric
     inputs: depths (1, 1, H, W) in metres, flows (1, 2, H, W) t->t+1 and t+1->t, K (3, 3) and
     T_next = T_{t->t+1} (1, 4, 4) with its translation in metres."""
-    return motion_statistics(depth_t, depth_next, flow_ts, flow_st, K, T_next)["motion"] > threshold
-
-
-def motion_statistics(depth_t: torch.Tensor, depth_next: torch.Tensor, flow_ts: torch.Tensor, flow_st: torch.Tensor,
-                      K: torch.Tensor, T_next: torch.Tensor) -> dict[str, np.ndarray]:
-    """Every statistic of SEGMENTATION_STATISTICS (H, W) of one frame (moving_mask's inputs)."""
-    parsed = parse_motion(depth_t, depth_next, flow_ts, flow_st, K[None], T_next, 0.0)
-    motion = channel_norm(parsed.dynamic_motion)[0, 0]
-    residual = channel_norm(flow_ts - parsed.rigid_flow) / channel_norm(parsed.rigid_flow).clamp_min(1.0)
-    return {"motion": motion.numpy(), "motion_over_depth": (motion / depth_t[0, 0]).numpy(),
-            "flow_residual": (parsed.visibility * residual)[0, 0].numpy()}
+    return motion_statistic("motion", depth_t, depth_next, flow_ts, flow_st, K[None], T_next)[0, 0].numpy() > threshold
 
 
 def candidate_thresholds(values: np.ndarray, count: int = 100) -> np.ndarray:
@@ -160,7 +159,8 @@ def toward_truth(name: str, learned: SegmentationInput, true: SegmentationInput,
 def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: int = 4, max_batches: int | None = None,
                       moving_threshold: float = metrics.SYNTHETIC_MOVING_THRESHOLD,
                       truth: Sequence[str] = (), error_scale: float = 1.0, metric_depth: bool = False,
-                      validation: SyntheticSnippets | None = None, statistic: str = "motion"
+                      validation: SyntheticSnippets | None = None, statistic: str = "motion",
+                      calibrated_values: dict[tuple[int, int], np.ndarray] | None = None
                       ) -> dict[str, dict[str, float]]:
     """All metrics of the networks (an epc.runs.Networks, which puts them in eval mode) on a
     SyntheticSnippets dataset. Returns the eval.json layout.
@@ -172,31 +172,37 @@ def evaluate_networks(nets: Networks, dataset: SyntheticSnippets, batch_size: in
     the networks' (toward_truth): how much better the networks must be for the mask to pass.
     metric_depth: the segmentation and the metric steps take the depth as metres without median
     scaling (a stereo run's; protocol(metric_depth) says so).
-    validation: worlds apart from the training and the held-out ones on which the threshold of
-    `statistic` (of SEGMENTATION_STATISTICS) is chosen (calibrate_threshold), then scored on `dataset`
-    as "segmentation_calibrated" (with its "threshold" and "validation_miou") beside the fixed
-    threshold's "segmentation"."""
+    validation: worlds apart from the training and the held-out ones on which the calibrated mask is
+    chosen: a hmp.MovingMaskRule of `statistic` (of SEGMENTATION_STATISTICS) whose scale is 1 for
+    metric depth, else the validation worlds' scale_ratio, and whose threshold has the highest mIoU
+    there (calibrate_threshold). The rule needs no held-out ground truth (epc.predict applies it to
+    any footage); its scores on `dataset` are "segmentation_calibrated", beside the fixed threshold's
+    per-image median-scaled "segmentation". calibrated_values: a dict that receives the rule's (H, W)
+    statistic of every frame of `dataset`, keyed (sequence, frame); its mask is statistic > threshold."""
     if statistic not in SEGMENTATION_STATISTICS:
         raise ValueError(f"statistic: expected one of {', '.join(SEGMENTATION_STATISTICS)}, got {statistic!r}")
+    if not (error_scale >= 0 and math.isfinite(error_scale)):
+        raise ValueError(f"error_scale: expected a finite number >= 0, got {error_scale}")
     kwargs = dict(batch_size=batch_size, max_batches=max_batches, moving_threshold=moving_threshold,
-                  truth=segmentation_truth(truth), error_scale=error_scale, metric_depth=metric_depth,
-                  statistic=statistic)
-    result, values, moving_gt = _evaluate(nets, dataset, **kwargs)
-    if validation is not None:
-        _, on_validation, validation_gt = _evaluate(nets, validation, **kwargs)
-        threshold, chosen = calibrate_threshold(on_validation, validation_gt)
-        result["segmentation_calibrated"] = {**segmentation_at(values, moving_gt, threshold),
-                                             "threshold": threshold, "validation_miou": chosen["miou"]}
+                  truth=segmentation_truth(truth), error_scale=error_scale, metric_depth=metric_depth)
+    if validation is None:
+        return _evaluate(nets, dataset, **kwargs)[0]
+    on_validation, validation_frames = _evaluate(nets, validation, **kwargs)
+    scale = 1.0 if metric_depth else on_validation["depth"]["scale_ratio"]
+    values, moving_gt = _calibration_values(validation_frames, statistic, scale, truth, error_scale)
+    threshold, chosen = calibrate_threshold(values, moving_gt)
+    rule = MovingMaskRule(statistic, threshold, scale)   # what eval.json keeps of it: threshold and scale
+    result, frames = _evaluate(nets, dataset, **kwargs)
+    values, moving_gt = _calibration_values(frames, statistic, scale, truth, error_scale, calibrated_values)
+    result["segmentation_calibrated"] = {**segmentation_at(values, moving_gt, threshold), "threshold": threshold,
+                                         "validation_miou": chosen["miou"], "scale": rule.scale}
     return result
 
 
-def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, error_scale, metric_depth,
-              statistic):
-    """(evaluate_networks' dict, the values of `statistic`, the moving ground truth), the last two over
-    the scored pixels of every frame."""
-    if not (error_scale >= 0 and math.isfinite(error_scale)):
-        raise ValueError(f"error_scale: expected a finite number >= 0, got {error_scale}")
-    values, labels = [], []
+def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, error_scale, metric_depth):
+    """(evaluate_networks' dict without the calibrated mask, the segmentation inputs of every frame:
+    _SegmentationFrame)."""
+    frames = []
     depth_acc, unscaled_acc, ratios = metrics.MeanAccumulator(), metrics.MeanAccumulator(), []
     flows, rigid_flows = _FlowSplits(), _FlowSplits()
     confusion = metrics.ConfusionMatrix(2)
@@ -208,7 +214,7 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
         batches = list(batches)[:max_batches]
     for start in batches:
         items = [dataset[k] for k in range(start, min(n, start + batch_size))]
-        batch = {key: torch.stack([it[key] for it in items]) for key in items[0]}
+        batch = stack_samples(items)
         target, sources = batch["target"], batch["sources"]
         depth = nets.depth(torch.cat([target, sources[:, 1]]))
         depth_t, depth_next = depth[:len(items)], depth[len(items):]
@@ -228,22 +234,18 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
             k, i = int(item["sequence"]), int(item["frame"])
             step_poses[(k, i)] = poses[b, 1].numpy()                       # T_{i -> i+1}
             step_poses.setdefault((k, i - 1), invert_transform(poses[b:b + 1, 0])[0].numpy())  # T_{i-1 -> i}
-            # Moving objects: the HMP's unexplained motion, depths and translation in metres.
+            # The paper's moving objects: the HMP's unexplained motion, depths and translation in metres
+            # by this image's median scaling.
             scale = 1.0 if metric_depth else _median_scale(pred, gt)
-            step = _metric_pose(poses[b:b + 1, 1], scale)                   # T_{i -> i+1}, metres
-            metric_steps[(k, i)] = step[0].numpy()
+            metric_steps[(k, i)] = _metric_pose(poses[b:b + 1, 1], scale)[0].numpy()
             metric_steps.setdefault((k, i - 1), invert_transform(_metric_pose(poses[b:b + 1, 0], scale))[0].numpy())
-            seg = {"depth": (depth_t[b:b + 1] * scale, depth_next[b:b + 1] * scale),
-                   "pose": step, "flow": (flow_ts[b:b + 1], flow_st[b:b + 1])}
-            if truth or error_scale != 1.0:
-                seq = dataset.sequences[k]
-                true = {"depth": (item["depth_gt"][None], seq["depth"][i + 1][None]),
-                        "pose": torch.from_numpy(_true_step(dataset, k, i)).float()[None],
-                        "flow": (item["flow_gt"][None], seq["flow_backward"][i][None])}
-                seg = {t: true[t] if t in truth else toward_truth(t, seg[t], true[t], error_scale) for t in seg}
-            frame = motion_statistics(*seg["depth"], *seg["flow"], item["K"], seg["pose"])
-            confusion.add(moving_gt, frame["motion"] > moving_threshold, scored)
-            values.append(frame[statistic][scored]), labels.append(moving_gt[scored])
+            frame = _SegmentationFrame(
+                k, i, (depth_t[b:b + 1], depth_next[b:b + 1], flow_ts[b:b + 1], flow_st[b:b + 1], item["K"][None],
+                       poses[b:b + 1, 1]), _true_inputs(dataset, item) if truth or error_scale != 1.0 else None,
+                moving_gt, scored)
+            motion = motion_statistic("motion", *frame.inputs(scale, truth, error_scale))[0, 0].numpy()
+            confusion.add(moving_gt, motion > moving_threshold, scored)
+            frames.append(frame)
     result = {
         "depth": {**_pick(depth_acc.result(), DEPTH_METRICS), "abs_rel_unscaled": unscaled_acc.result()["abs_rel"],
                   "scale_ratio": _scale_ratio(ratios)},
@@ -252,7 +254,47 @@ def _evaluate(nets, dataset, batch_size, max_batches, moving_threshold, truth, e
         "odometry": {**_odometry(dataset, step_poses), **_step_errors(dataset, metric_steps)},
         "segmentation": _segmentation(confusion),
     }
-    return result, _pooled(values), _pooled(labels)
+    return result, frames
+
+
+class _SegmentationFrame:
+    """One frame's HMP inputs as the networks give them (network units; motion_statistic's order),
+    the ground truth's where asked (metres), its moving objects and its scored pixels."""
+
+    def __init__(self, sequence, frame, learned, true, moving_gt, scored):
+        self.sequence, self.frame, self.learned, self.true = sequence, frame, learned, true
+        self.moving_gt, self.scored = moving_gt, scored
+
+    def inputs(self, scale, truth, error_scale):
+        """motion_statistic's inputs: the learned ones scaled to metres by scale, those named in truth
+        taken from the ground truth, the others moved toward it by error_scale (toward_truth)."""
+        depth_t, depth_next, flow_ts, flow_st, K, T = scaled_inputs(scale, *self.learned)
+        if self.true is None:
+            return depth_t, depth_next, flow_ts, flow_st, K, T
+        seg = {"depth": (depth_t, depth_next), "pose": T, "flow": (flow_ts, flow_st)}
+        seg = {t: self.true[t] if t in truth else toward_truth(t, seg[t], self.true[t], error_scale) for t in seg}
+        return (*seg["depth"], *seg["flow"], K, seg["pose"])
+
+
+def _true_inputs(dataset, item):
+    """The ground truth of a sample's segmentation inputs, as _SegmentationFrame.inputs takes them."""
+    k, i = int(item["sequence"]), int(item["frame"])
+    seq = dataset.sequences[k]
+    return {"depth": (item["depth_gt"][None], seq["depth"][i + 1][None]),
+            "pose": torch.from_numpy(_true_step(dataset, k, i)).float()[None],
+            "flow": (item["flow_gt"][None], seq["flow_backward"][i][None])}
+
+
+def _calibration_values(frames, statistic, scale, truth, error_scale, maps=None):
+    """(the statistic over the scored pixels of every frame, pooled; the moving ground truth there);
+    maps: a dict that receives each frame's (H, W) statistic."""
+    values, labels = [], []
+    for frame in frames:
+        value = motion_statistic(statistic, *frame.inputs(scale, truth, error_scale))[0, 0].numpy()
+        values.append(value[frame.scored]), labels.append(frame.moving_gt[frame.scored])
+        if maps is not None:
+            maps[(frame.sequence, frame.frame)] = value
+    return _pooled(values), _pooled(labels)
 
 
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -290,12 +332,12 @@ def _odometry(dataset, step_poses):
     """5-frame ATE over every sequence, chaining the frame-to-frame poses (camera-to-world)."""
     trajectories = []
     for k, seq in enumerate(dataset.sequences):
-        chain = [np.eye(4)]
+        steps = []   # the steps from frame 0 on, up to the first one the evaluation did not see
         for i in range(seq["poses"].shape[0] - 1):
             if (k, i) not in step_poses:
                 break
-            chain.append(chain[-1] @ np.linalg.inv(step_poses[(k, i)]))
-        trajectories.append(np.stack(chain))
+            steps.append(step_poses[(k, i)])
+        trajectories.append(chain_poses(steps))
     return _pooled_ate(dataset, trajectories)
 
 

@@ -17,6 +17,7 @@ from torch.utils.data import Dataset
 
 import epc_ops
 
+from ..data.base import stack_samples
 from ..losses import structural_cost
 from ..runs import Networks
 
@@ -31,7 +32,7 @@ def _batches(dataset: Dataset, batch_size: int, max_batches: int | None):
     starts = list(range(0, len(dataset), batch_size))[:max_batches]
     for start in starts:
         items = [dataset[k] for k in range(start, min(len(dataset), start + batch_size))]
-        yield {key: torch.stack([it[key] for it in items]) for key in ("target", "sources", "K")}
+        yield stack_samples(items, ("target", "sources", "K"))
 
 
 def _mean_cost(target: torch.Tensor, synthesized: Sequence[torch.Tensor]) -> torch.Tensor:

@@ -3,9 +3,9 @@
 (flow magnitude, occluded and moving pixels), and those of KITTI flow ground-truth files beside them."""
 import sys
 
-import numpy as np
 import torch
 
+from ..base import to_chw
 from . import render
 from .dataset import SyntheticSnippets, flow_statistics, world_statistics
 
@@ -16,7 +16,7 @@ if sys.argv[1:2] == ["stats"]:
         print(f"synthetic {split} ({worlds} worlds, 64x192): " + ", ".join(f"{k} {v:.4f}" for k, v in stats.items()))
     for path in sys.argv[2:]:
         flow, valid = read_kitti_flow_png(path)
-        flow = torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))[None].double()
+        flow = to_chw(flow)[None].double()
         stats = flow_statistics(flow, torch.from_numpy(valid)[None, None])
         print(f"{path} ({valid.mean():.1%} of the pixels valid): " + ", ".join(f"{k} {v:.4f}" for k, v in stats.items()))
 else:

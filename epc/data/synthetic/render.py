@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from ...atomic import atomic_write
 from .world import (CAMERA_HEIGHT, GROUND_ID, ROAD_HALF_WIDTH, SKY_DEPTH, SKY_ID, STEREO_BASELINE, WorldOptions,
                     intrinsics, make_world)
 
@@ -153,6 +154,89 @@ def _remainder(a, period, inverse=None):
     return a - q
 
 
+def _box_entries(first: np.ndarray, end: np.ndarray):
+    """The entries (box, k) for k in [first, end) of every box, stored box after box: (each box's
+    first entry, its number of entries, per entry its box and its k)."""
+    n = end - first
+    start = np.cumsum(n) - n
+    box = np.repeat(np.arange(len(n)), n)
+    return start, n, box, np.arange(len(box)) - (start - first)[box]
+
+
+@dataclass
+class _Columns:
+    """The column table of a cast: per (box, column of its rectangle) the x and z slabs."""
+
+    start: np.ndarray     # (V,) each box's first entry
+    width: np.ndarray     # (V,) its number of entries (columns)
+    box: np.ndarray       # per entry: its box (an index into the visible boxes)
+    col: np.ndarray       # its column
+    near: np.ndarray      # float32 the entry distance of its x and z slabs
+    far: np.ndarray       # float32 their exit distance
+    axis: np.ndarray      # int32 which of the two slabs gives near (0 or 2)
+    y_beats: np.ndarray   # float32 the y slab's entry distances above which a top or bottom face is hit
+    code: np.ndarray      # int32 1 + the entry's index: its code in View.entry
+
+
+def _column_table(dx: np.ndarray, dz: np.ndarray, lo_c: np.ndarray, hi_c: np.ndarray, c0: np.ndarray,
+                  c1: np.ndarray) -> _Columns:
+    """The x and z slabs of the boxes (corners lo_c, hi_c relative to the camera) on the columns
+    [c0, c1) of their rectangles; dx, dz: the rays' x and z directions per column."""
+    col_start, w, col_box, col = _box_entries(c0, c1)
+    inv_x, inv_z = _reciprocal(dx)[col], _reciprocal(dz)[col]
+    t1x, t2x = lo_c[col_box, 0] * inv_x, hi_c[col_box, 0] * inv_x
+    t1z, t2z = lo_c[col_box, 2] * inv_z, hi_c[col_box, 2] * inv_z
+    near_x, near_z = np.minimum(t1x, t2x), np.minimum(t1z, t2z)
+    near_xz = np.maximum(near_x, near_z)
+    far_xz = np.minimum(np.maximum(t1x, t2x), np.maximum(t1z, t2z))
+    axis_xz = np.where(near_x >= near_z, 0, 2).astype(np.int32)     # the first axis on ties, as argmax
+    # The y slab wins (a top or bottom face) if its entry distance is the largest, z losing ties.
+    y_beats = np.where(axis_xz == 0, near_xz, np.nextafter(near_xz, _F(-np.inf)))
+    code = np.arange(1, len(col_box) + 1, dtype=np.int32)
+    return _Columns(col_start, w, col_box, col, near_xz, far_xz, axis_xz, y_beats, code)
+
+
+def _row_table(dy: np.ndarray, lo_c: np.ndarray, hi_c: np.ndarray, r0: np.ndarray, r1: np.ndarray):
+    """The row table of a cast: per (box, row of its rectangle [r0, r1)) the y slab, as (each box's
+    first entry, its number of entries, the entry and the exit distances (entries, 1)); dy: the
+    rays' y direction per row, lo_c, hi_c: the boxes' corners relative to the camera."""
+    row_start, h, row_box, row = _box_entries(r0, r1)
+    inv_y = _reciprocal(dy)[row]
+    t1y, t2y = lo_c[row_box, 1] * inv_y, hi_c[row_box, 1] * inv_y
+    return row_start, h, np.minimum(t1y, t2y)[:, None], np.maximum(t1y, t2y)[:, None]
+
+
+def _slab_test_boxes(depth: np.ndarray, entry: np.ndarray, columns: _Columns, rows: tuple, rects: tuple,
+                     flat: np.ndarray, close: np.ndarray) -> None:
+    """Slab-tests every box on the samples of its rectangle (rects: r0, r1, c0, c1 of the sample
+    grid), in index order with a strict depth test (so ties go to the lower index), updating
+    depth and entry in place where it is hit nearer. A box costs a broadcast max, two mins, a
+    compare and two masked copies on its rectangle, all in cache. flat: whether the box can show
+    its top or bottom face; close: whether it needs the near > 0.05 test."""
+    row_start, h, near_y, far_y = rows
+    r0, r1, c0, c1 = rects
+    near_xz, far_xz, y_beats, code = columns.near, columns.far, columns.y_beats, columns.code
+    far = np.empty(depth.size, _F)
+    for a0, a1, b0, b1, rr0, rr1, cc0, cc1, f, n in zip(
+            row_start.tolist(), (row_start + h).tolist(), columns.start.tolist(),
+            (columns.start + columns.width).tolist(),
+            r0.tolist(), r1.tolist(), c0.tolist(), c1.tolist(), flat.tolist(), close.tolist()):
+        ny = near_y[a0:a1]
+        near = np.maximum(near_xz[b0:b1], ny)
+        current = depth[rr0:rr1, cc0:cc1]
+        limit = far[:near.size].reshape(near.shape)
+        np.minimum(far_xz[b0:b1], far_y[a0:a1], out=limit)
+        np.minimum(limit, current, out=limit)      # near < far and near < the depth so far
+        hit = near < limit
+        if n:
+            hit &= near > _F(0.05)
+        np.copyto(current, near, where=hit)
+        codes = code[b0:b1]
+        if f:
+            codes = np.where(ny > y_beats[b0:b1], codes | TOP_FACE, codes)
+        np.copyto(entry[rr0:rr1, cc0:cc1], codes, where=hit)
+
+
 def cast(pose: np.ndarray, K: np.ndarray, height: int, width: int, lo: np.ndarray, hi: np.ndarray,
          boxes: tuple[np.ndarray, np.ndarray], scale: int = 1) -> View:
     """Casts one ray per sample of an upright camera (pose (4, 4), intrinsics K, numpy float32):
@@ -185,55 +269,18 @@ def cast(pose: np.ndarray, K: np.ndarray, height: int, width: int, lo: np.ndarra
     V = len(index)
     r0, r1, c0, c1 = (rects * scale).T
     lo_c, hi_c = lo[index] - c, hi[index] - c
-    # Column table: per (box, column of its rectangle) the x and z slabs.
-    w = c1 - c0
-    col_start = np.cumsum(w) - w
-    col_box = np.repeat(np.arange(V), w)
-    col = np.arange(len(col_box)) - (col_start - c0)[col_box]
-    inv_x, inv_z = _reciprocal(dx)[col], _reciprocal(dz)[col]
-    t1x, t2x = lo_c[col_box, 0] * inv_x, hi_c[col_box, 0] * inv_x
-    t1z, t2z = lo_c[col_box, 2] * inv_z, hi_c[col_box, 2] * inv_z
-    near_x, near_z = np.minimum(t1x, t2x), np.minimum(t1z, t2z)
-    near_xz = np.maximum(near_x, near_z)
-    far_xz = np.minimum(np.maximum(t1x, t2x), np.maximum(t1z, t2z))
-    axis_xz = np.where(near_x >= near_z, 0, 2).astype(np.int32)     # the first axis on ties, as argmax
-    # The y slab wins (a top or bottom face) if its entry distance is the largest, z losing ties.
-    y_beats = np.where(axis_xz == 0, near_xz, np.nextafter(near_xz, _F(-np.inf)))
-    code = np.arange(1, len(col_box) + 1, dtype=np.int32)
-    # Row table: per (box, row of its rectangle) the y slab.
-    h = r1 - r0
-    row_start = np.cumsum(h) - h
-    row_box = np.repeat(np.arange(V), h)
-    row = np.arange(len(row_box)) - (row_start - r0)[row_box]
-    inv_y = _reciprocal(dy)[row]
-    t1y, t2y = lo_c[row_box, 1] * inv_y, hi_c[row_box, 1] * inv_y
-    near_y, far_y = np.minimum(t1y, t2y)[:, None], np.maximum(t1y, t2y)[:, None]
+    columns = _column_table(dx, dz, lo_c, hi_c, c0, c1)
+    rows = _row_table(dy, lo_c, hi_c, r0, r1)
     # Only a box whose top (bottom) is below (above) the camera can show that face; only a box
     # that reaches within 0.05 of the camera plane needs the near > 0.05 test.
     flat = (lo_c[:, 1] > 0) | (hi_c[:, 1] < 0)
-    close = np.minimum.reduceat(near_xz, col_start) <= _F(0.05) if V else flat
-    far = np.empty(Hs * Ws, _F)
-    for a0, a1, b0, b1, rr0, rr1, cc0, cc1, f, n in zip(
-            row_start.tolist(), (row_start + h).tolist(), col_start.tolist(), (col_start + w).tolist(),
-            r0.tolist(), r1.tolist(), c0.tolist(), c1.tolist(), flat.tolist(), close.tolist()):
-        ny = near_y[a0:a1]
-        near = np.maximum(near_xz[b0:b1], ny)
-        current = depth[rr0:rr1, cc0:cc1]
-        limit = far[:near.size].reshape(near.shape)
-        np.minimum(far_xz[b0:b1], far_y[a0:a1], out=limit)
-        np.minimum(limit, current, out=limit)      # near < far and near < the depth so far
-        hit = near < limit
-        if n:
-            hit &= near > _F(0.05)
-        np.copyto(current, near, where=hit)
-        codes = code[b0:b1]
-        if f:
-            codes = np.where(ny > y_beats[b0:b1], codes | TOP_FACE, codes)
-        np.copyto(entry[rr0:rr1, cc0:cc1], codes, where=hit)
+    close = np.minimum.reduceat(columns.near, columns.start) <= _F(0.05) if V else flat
+    _slab_test_boxes(depth, entry, columns, rows, (r0, r1, c0, c1), flat, close)
     z1 = np.zeros(1, np.int64)
     return View((Hs, Ws), c, dx, dy, dz, depth, entry, np.where(ground, GROUND_ID, SKY_ID).astype(np.int32),
-                depth_row, Hs - int(ground.sum()), np.concatenate([z1, index[col_box]]), np.concatenate([z1, col]),
-                np.concatenate([np.full(1, np.inf, _F), near_xz]), np.concatenate([z1.astype(np.int32), axis_xz]))
+                depth_row, Hs - int(ground.sum()), np.concatenate([z1, index[columns.box]]),
+                np.concatenate([z1, columns.col]), np.concatenate([np.full(1, np.inf, _F), columns.near]),
+                np.concatenate([z1.astype(np.int32), columns.axis]))
 
 
 def _hits(view):
@@ -308,55 +355,67 @@ def _texel_index(u, v):
     return iv
 
 
-def _image(view, lo, colours, building, seed, s):
-    """The anti-aliased RGB image (3, H, W) of a view cast at scale s: its samples shaded —
-    textures fixed to each surface (object-local for boxes, whose min corners at this frame
-    are lo), Lambert shading, a sky gradient — and averaged over each pixel's s x s samples.
+def _entry_table(view: View, lo_e: np.ndarray, is_building: np.ndarray, colours: np.ndarray) -> torch.Tensor:
+    """The shading properties of the column tables' entries (entry 0 a dummy) as the rows of one
+    (6, entries) float32 table, so that a single index_select per band fetches all: v's origin,
+    the texel column and the side pattern (both as int32 bits), then colour x light (3 rows).
 
-    Box hits are shaded from the column tables: a side hit's surface coordinate u (so its
-    texel column and window column), its light and its box's colour, origin and pattern are
-    properties of its (box, column) entry, fetched for a band's samples by one index_select of
-    a 6-row table; per sample only the height coordinate v and what follows from it are
-    computed. The few top-face hits are shaded on their own, the ground only where it is seen.
-    Side faces' dark bands and windows are a lookup by texel row (_SIDE_DIM); the colour
-    table holds colour x light. Views of over _BAND samples are shaded in bands of rows.
-    """
-    Hs, Ws = view.shape
-    tex, box_tex = _texture(seed)
-    c, dx, dy, dz = view.centre, view.dx, view.dy, view.dz
-    # Per column-table entry (entry 0 a dummy): the side hit at depth near_xz.
+    A side hit lies at depth near_xz of its entry, so its surface coordinate u (so its texel
+    column and window column), its light and its box's colour, origin and pattern are
+    properties of its (box, column) entry. lo_e and is_building: the entries' boxes' min
+    corners and whether they are buildings."""
+    c, dx, dz = view.centre, view.dx, view.dz
     box, col, axis = view.box, view.col, view.axis_xz
-    lo_e = lo[box]
+    # Per column-table entry: the side hit at depth near_xz.
     d_e = np.where(np.isfinite(view.near_xz), view.near_xz, _F(0))
     x_e, z_e = c[0] + dx[col] * d_e, c[2] + dz[col] * d_e
     u_e = np.where(axis == 0, z_e - lo_e[:, 2], x_e - lo_e[:, 0])
-    is_building = building[box]
-    # Per-entry properties as the rows of one table: a single index_select per band fetches all.
     table = np.empty((6, len(box)), _F)
     table[0] = lo_e[:, 1]                                                   # v's origin
     table[1].view(np.int32)[:] = np.floor((u_e * _F(2.0) + _F(101)) * _F(8)).astype(np.int32) & _MASK
     window = is_building & (_remainder(u_e, 2.5) > _F(1.4))
     table[2].view(np.int32)[:] = np.where(window, _WINDOWS, np.where(is_building, _PLAIN, _BANDS))
     table[3:] = colours[box].T * _LAMBERT[axis]
-    table = torch.from_numpy(table)
-    sky_rows = torch.linspace(0, 1, Hs).numpy()      # torch's float32 linspace
-    sky = np.stack([_F(0.55) + _F(0.2) * sky_rows, _F(0.7) + _F(0.15) * sky_rows, _F(0.95) - _F(0.05) * sky_rows])
+    return torch.from_numpy(table)
+
+
+def _sky_gradient(rows: int) -> np.ndarray:
+    """The sky's colour (3, rows) per sample row: light blue, paler towards the horizon."""
+    sky_rows = torch.linspace(0, 1, rows).numpy()      # torch's float32 linspace
+    return np.stack([_F(0.55) + _F(0.2) * sky_rows, _F(0.7) + _F(0.15) * sky_rows, _F(0.95) - _F(0.05) * sky_rows])
+
+
+def _top_faces(view: View, lo_e: np.ndarray, is_building: np.ndarray, colours: np.ndarray, box_tex: np.ndarray):
+    """(the flat indices of the samples on top faces, ascending; their (texel, colour x light (3, n),
+    dim), or None if there are none). Top faces are few and both their surface coordinates vary,
+    so they are shaded for the whole view at once: cars and poles dark stripes every 0.5 m,
+    buildings' roofs dark patches."""
+    Ws = view.shape[1]
+    c, dx, dz = view.centre, view.dx, view.dz
     flat_depth, flat_entry = view.depth.reshape(-1), view.entry.reshape(-1)
-    # Top faces (few): both surface coordinates vary; shaded for the whole view at once.
     top = np.flatnonzero(flat_entry >= TOP_FACE)
-    if len(top):
-        et, dt = flat_entry[top] & (TOP_FACE - 1), flat_depth[top]
-        ct = top % Ws
-        lt = lo_e[et]
-        u = (c[0] + dx[ct] * dt) - lt[:, 0]
-        vt = (c[2] + dz[ct] * dt) - lt[:, 2]
-        bt = is_building[et]
-        top_texel = box_tex.take(_texel_index(u * _F(2.0) + _F(101), vt * _F(2.0)))
-        top_rgb = colours[box[et]].T * _LAMBERT[1]
-        top_dim = np.ones(len(top), _F)
-        np.copyto(top_dim, _F(0.5), where=~bt & (_remainder(vt, 0.5) < _F(0.08)))
-        np.copyto(top_dim, _F(0.35), where=bt & (_remainder(u, 2.5) > _F(1.4)) & (_remainder(vt, 3.0) > _F(1.6)))
-    # The ground, where seen (rows from ground_from on, no box): shaded for the whole view at once.
+    if not len(top):
+        return top, None
+    et, dt = flat_entry[top] & (TOP_FACE - 1), flat_depth[top]
+    ct = top % Ws
+    lt = lo_e[et]
+    u = (c[0] + dx[ct] * dt) - lt[:, 0]
+    vt = (c[2] + dz[ct] * dt) - lt[:, 2]
+    bt = is_building[et]
+    top_texel = box_tex.take(_texel_index(u * _F(2.0) + _F(101), vt * _F(2.0)))
+    top_rgb = colours[view.box[et]].T * _LAMBERT[1]
+    top_dim = np.ones(len(top), _F)
+    np.copyto(top_dim, _F(0.5), where=~bt & (_remainder(vt, 0.5) < _F(0.08)))
+    np.copyto(top_dim, _F(0.35), where=bt & (_remainder(u, 2.5) > _F(1.4)) & (_remainder(vt, 3.0) > _F(1.6)))
+    return top, (top_texel, top_rgb, top_dim)
+
+
+def _ground_tones(view: View, tex: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the flat indices of the samples that see the ground, ascending, and their shade): the
+    ground where seen (rows from ground_from on, no box), shaded for the whole view at once: the
+    road with its dashed centre line and edge lines, tiled pavement beside it."""
+    Ws = view.shape[1]
+    c, dx, dz = view.centre, view.dx, view.dz
     g = view.ground_from
     rows, cols = np.nonzero(view.entry[g:] == 0)
     rows += g
@@ -376,48 +435,89 @@ def _image(view, lo, colours, building, seed, s):
     tone[centre[_remainder(z[centre], 6.0) < _F(3.0)]] = _F(0.92)
     tone[np.abs(ax - _F(ROAD_HALF_WIDTH - 0.15)) < _F(0.08)] = _F(0.92)
     tone *= _F(_GROUND_LIGHT)
+    return seen, tone
+
+
+def _shade_band(view: View, r0: int, r1: int, table: torch.Tensor, box_tex: np.ndarray, top: tuple,
+                sky: np.ndarray, ground: tuple) -> np.ndarray:
+    """The shaded samples (3, r1 - r0, Ws) of the sample rows [r0, r1) of a view.
+
+    Box hits are shaded from the entry table (:func:`_entry_table`), fetched for the band's
+    samples by one index_select; per sample only the height coordinate v and what follows from
+    it are computed. Side faces' dark bands and windows are a lookup by texel row (_SIDE_DIM).
+    top: (flat indices, shading) of the top-face hits (:func:`_top_faces`), pasted over the
+    side shading; sky: :func:`_sky_gradient`; ground: (flat indices, tones) (:func:`_ground_tones`)."""
+    Ws = view.shape[1]
+    c, dy = view.centre, view.dy
+    depth, entry = view.depth[r0:r1], view.entry[r0:r1]
+    e = (entry & (TOP_FACE - 1)).reshape(-1)
+    lo_y, iu, pattern, *rgb = table.index_select(1, torch.from_numpy(e)).numpy()
+    v = (c[1] + dy[r0:r1, None] * depth).reshape(-1)
+    v -= lo_y
+    t = np.floor(v * _F(16)).astype(np.int64)     # (v * 2) * 8, exactly: the texel row, unwrapped
+    dim = _SIDE_DIM.take((t & (_SIDE_PERIOD - 1)) + pattern.view(np.int32))
+    t &= _MASK
+    t <<= 9
+    t += iu.view(np.int32)
+    texel = box_tex.take(t)
+    top, top_shading = top
+    t0, t1 = np.searchsorted(top, (r0 * Ws, r1 * Ws))
+    if t1 > t0:
+        top_texel, top_rgb, top_dim = top_shading
+        at = top[t0:t1] - r0 * Ws
+        texel[at], dim[at] = top_texel[t0:t1], top_dim[t0:t1]
+        for k in range(3):
+            rgb[k][at] = top_rgb[k, t0:t1]
+    texel *= dim
+    out = np.empty((3, r1 - r0, Ws), _F)
+    g0 = min(max(view.ground_from, r0), r1)      # rows [r0, g0) see the sky, the rest the ground
+    sky_seen = entry[:g0 - r0] == 0
+    seen, tone = ground
+    s0, s1 = np.searchsorted(seen, (r0 * Ws, r1 * Ws))
+    for k in range(3):
+        np.multiply(rgb[k], texel, out=out[k].reshape(-1))     # (colour * light) * (texel * dim)
+        np.copyto(out[k, :g0 - r0], sky[k, r0:g0, None], where=sky_seen)
+        out[k].reshape(-1)[seen[s0:s1] - r0 * Ws] = tone[s0:s1]
+    return out
+
+
+def _pixel_means(samples: np.ndarray, s: int) -> np.ndarray:
+    """The means (3, h, w) of the s x s windows of samples (3, h * s, w * s)."""
+    # The window's samples summed in row-major order, over s * s (as avg_pool2d). Every sample
+    # lies in [0, 1] by construction (colours, lights, shades and tones <= 1), so the means need
+    # no clipping.
+    total = samples[:, 0::s, 0::s] + samples[:, 0::s, 1::s] if s > 1 else samples.copy()
+    for i in range(s):
+        for j in range(s):
+            if i * s + j > 1:
+                total += samples[:, i::s, j::s]
+    if s > 1:
+        total /= _F(s * s)
+    return total
+
+
+def _image(view, lo, colours, building, seed, s):
+    """The anti-aliased RGB image (3, H, W) of a view cast at scale s: its samples shaded —
+    textures fixed to each surface (object-local for boxes, whose min corners at this frame
+    are lo), Lambert shading, a sky gradient — and averaged over each pixel's s x s samples.
+
+    Box hits are shaded from the column tables (:func:`_entry_table`, :func:`_shade_band`), the
+    few top-face hits on their own (:func:`_top_faces`), the ground only where it is seen
+    (:func:`_ground_tones`). Views of over _BAND samples are shaded in bands of rows.
+    """
+    Hs, Ws = view.shape
+    tex, box_tex = _texture(seed)
+    lo_e, is_building = lo[view.box], building[view.box]
+    table = _entry_table(view, lo_e, is_building, colours)
+    sky = _sky_gradient(Hs)
+    top = _top_faces(view, lo_e, is_building, colours, box_tex)
+    ground = _ground_tones(view, tex)
     H, W = Hs // s, Ws // s
     image = np.empty((3, H, W), _F)
     band = max(1, _BAND // (Ws * s)) * s
     for r0 in range(0, Hs, band):
         r1 = min(Hs, r0 + band)
-        depth, entry = view.depth[r0:r1], view.entry[r0:r1]
-        e = (entry & (TOP_FACE - 1)).reshape(-1)
-        lo_y, iu, pattern, *rgb = table.index_select(1, torch.from_numpy(e)).numpy()
-        v = (c[1] + dy[r0:r1, None] * depth).reshape(-1)
-        v -= lo_y
-        t = np.floor(v * _F(16)).astype(np.int64)     # (v * 2) * 8, exactly: the texel row, unwrapped
-        dim = _SIDE_DIM.take((t & (_SIDE_PERIOD - 1)) + pattern.view(np.int32))
-        t &= _MASK
-        t <<= 9
-        t += iu.view(np.int32)
-        texel = box_tex.take(t)
-        t0, t1 = np.searchsorted(top, (r0 * Ws, r1 * Ws))
-        if t1 > t0:
-            at = top[t0:t1] - r0 * Ws
-            texel[at], dim[at] = top_texel[t0:t1], top_dim[t0:t1]
-            for k in range(3):
-                rgb[k][at] = top_rgb[k, t0:t1]
-        texel *= dim
-        out = np.empty((3, r1 - r0, Ws), _F)
-        g0 = min(max(view.ground_from, r0), r1)      # rows [r0, g0) see the sky, the rest the ground
-        sky_seen = entry[:g0 - r0] == 0
-        s0, s1 = np.searchsorted(seen, (r0 * Ws, r1 * Ws))
-        for k in range(3):
-            np.multiply(rgb[k], texel, out=out[k].reshape(-1))     # (colour * light) * (texel * dim)
-            np.copyto(out[k, :g0 - r0], sky[k, r0:g0, None], where=sky_seen)
-            out[k].reshape(-1)[seen[s0:s1] - r0 * Ws] = tone[s0:s1]
-        # Pixel means: the window's samples summed in row-major order, over s * s (as avg_pool2d).
-        # Every sample lies in [0, 1] by construction (colours, lights, shades and tones <= 1),
-        # so the means need no clipping.
-        total = out[:, 0::s, 0::s] + out[:, 0::s, 1::s] if s > 1 else out.copy()
-        for i in range(s):
-            for j in range(s):
-                if i * s + j > 1:
-                    total += out[:, i::s, j::s]
-        if s > 1:
-            total /= _F(s * s)
-        image[:, r0 // s:r1 // s] = total
+        image[:, r0 // s:r1 // s] = _pixel_means(_shade_band(view, r0, r1, table, box_tex, top, sky, ground), s)
     return image
 
 
@@ -498,6 +598,75 @@ def _flow_between(hits_a, pose_b, K, velocities, step, hits_b, flow, occlusion=N
     np.logical_not(visible, out=occlusion[0], casting="unsafe")
 
 
+def _world_tensors(seed: int, num_frames: int, opts: WorldOptions):
+    """The world of a sequence as arrays: (camera-to-world poses (N, 4, 4), the boxes' min and max
+    corners and velocities (B, 3) at frame 0, torch float32; their colours (B, 3) float32 and
+    whether each is a building, numpy; whether an id moves, numpy, indexed by id + 1)."""
+    poses_np, boxes = make_world(seed, num_frames, opts)
+    poses = torch.tensor(poses_np, dtype=torch.float32)
+    lo = torch.tensor(np.stack([b.lo for b in boxes]), dtype=torch.float32)
+    hi = torch.tensor(np.stack([b.hi for b in boxes]), dtype=torch.float32)
+    velocities = torch.tensor(np.stack([b.velocity for b in boxes]), dtype=torch.float32)
+    colours = torch.tensor(np.stack([b.colour for b in boxes]), dtype=torch.float32).numpy()
+    building = np.array([b.kind == "building" for b in boxes])
+    moving_box = np.concatenate([[False, False], (velocities.abs().sum(-1) > 0).numpy()])   # by id + 1
+    return poses, lo, hi, velocities, colours, building, moving_box
+
+
+def _run_stages(*stages) -> None:
+    """Runs each (function, count) of stages on range(count), on RENDER_THREADS threads (numpy
+    releases the GIL), a stage once the one before has finished."""
+    if RENDER_THREADS > 1:
+        with ThreadPoolExecutor(RENDER_THREADS) as pool:
+            for function, count in stages:
+                list(pool.map(function, range(count)))
+    else:
+        for function, count in stages:
+            for i in range(count):
+                function(i)
+
+
+def _render(seed: int, num_frames: int, height: int, width: int, opts: WorldOptions) -> dict[str, torch.Tensor]:
+    """What :func:`render_sequence` returns, rendered: the frames, then the flows between them."""
+    poses, lo, hi, velocities, colours, building, moving_box = _world_tensors(seed, num_frames, opts)
+    K = intrinsics(height, width)
+    right_offset = torch.eye(4)
+    right_offset[0, 3] = STEREO_BASELINE
+    K_n = K.numpy()
+    v = velocities.numpy()
+    N, H, W = num_frames, height, width
+    images = np.empty((N, 3, H, W), _F)
+    images_right = np.empty((N, 3, H, W), _F) if opts.stereo else None
+    depth, moving = np.empty((N, 1, H, W), _F), np.empty((N, 1, H, W), _F)
+    forward, backward = np.empty((N - 1, 2, H, W), _F), np.empty((N - 1, 2, H, W), _F)
+    occlusion = np.empty((N - 1, 1, H, W), _F)
+    hits = [None] * N
+
+    def frame(i):
+        lo_i, hi_i = (lo + velocities * i).numpy(), (hi + velocities * i).numpy()
+        scene = (lo_i, hi_i, colours, building, seed, opts.supersampling)
+        hits[i], images[i] = _render_view(poses[i].numpy(), K_n, H, W, *scene)
+        depth[i, 0] = hits[i].depth
+        moving[i, 0] = moving_box.take(hits[i].ids + 1)
+        if opts.stereo:
+            right = (poses[i] @ right_offset).numpy()
+            images_right[i] = _render_view(right, K_n, H, W, *scene, centre=False)[1]
+
+    def flows(i):
+        _flow_between(hits[i], poses[i + 1], K, v, 1.0, hits[i + 1], forward[i], occlusion[i])
+        _flow_between(hits[i + 1], poses[i], K, v, -1.0, hits[i], backward[i])
+
+    with _torch_threads(1):
+        _texture(seed)
+        _run_stages((frame, N), (flows, N - 1))
+    out = {"images": images, "depth": depth, "K": K, "poses": poses, "baseline": torch.tensor(STEREO_BASELINE),
+           "flow_forward": forward, "flow_backward": backward, "occlusion": occlusion, "moving_mask": moving}
+    out = {k: torch.from_numpy(a) if isinstance(a, np.ndarray) else a for k, a in out.items()}
+    if opts.stereo:
+        out["images_right"] = torch.from_numpy(images_right)
+    return out
+
+
 def render_sequence(seed: int, num_frames: int, height: int, width: int, cache_dir: str | None = None,
                     **options) -> dict[str, torch.Tensor]:
     """Renders a sequence of the synthetic world with exact ground truth.
@@ -530,62 +699,10 @@ def render_sequence(seed: int, num_frames: int, height: int, width: int, cache_d
         if os.path.exists(path):
             with np.load(path) as data:
                 return {k: torch.from_numpy(data[k]) for k in data.files}
-    poses_np, boxes = make_world(seed, num_frames, opts)
-    poses = torch.tensor(poses_np, dtype=torch.float32)
-    K = intrinsics(height, width)
-    lo = torch.tensor(np.stack([b.lo for b in boxes]), dtype=torch.float32)
-    hi = torch.tensor(np.stack([b.hi for b in boxes]), dtype=torch.float32)
-    velocities = torch.tensor(np.stack([b.velocity for b in boxes]), dtype=torch.float32)
-    colours = torch.tensor(np.stack([b.colour for b in boxes]), dtype=torch.float32).numpy()
-    building = np.array([b.kind == "building" for b in boxes])
-    moving_box = np.concatenate([[False, False], (velocities.abs().sum(-1) > 0).numpy()])   # by id + 1
-    right_offset = torch.eye(4)
-    right_offset[0, 3] = STEREO_BASELINE
-    K_n = K.numpy()
-    v = velocities.numpy()
-    N, H, W = num_frames, height, width
-    images = np.empty((N, 3, H, W), _F)
-    images_right = np.empty((N, 3, H, W), _F) if opts.stereo else None
-    depth, moving = np.empty((N, 1, H, W), _F), np.empty((N, 1, H, W), _F)
-    forward, backward = np.empty((N - 1, 2, H, W), _F), np.empty((N - 1, 2, H, W), _F)
-    occlusion = np.empty((N - 1, 1, H, W), _F)
-    hits = [None] * N
-
-    def frame(i):
-        lo_i, hi_i = (lo + velocities * i).numpy(), (hi + velocities * i).numpy()
-        scene = (lo_i, hi_i, colours, building, seed, opts.supersampling)
-        hits[i], images[i] = _render_view(poses[i].numpy(), K_n, H, W, *scene)
-        depth[i, 0] = hits[i].depth
-        moving[i, 0] = moving_box.take(hits[i].ids + 1)
-        if opts.stereo:
-            right = (poses[i] @ right_offset).numpy()
-            images_right[i] = _render_view(right, K_n, H, W, *scene, centre=False)[1]
-
-    def flows(i):
-        _flow_between(hits[i], poses[i + 1], K, v, 1.0, hits[i + 1], forward[i], occlusion[i])
-        _flow_between(hits[i + 1], poses[i], K, v, -1.0, hits[i], backward[i])
-
-    with _torch_threads(1):
-        _texture(seed)
-        if RENDER_THREADS > 1:
-            with ThreadPoolExecutor(RENDER_THREADS) as pool:
-                list(pool.map(frame, range(N)))
-                list(pool.map(flows, range(N - 1)))
-        else:
-            for i in range(N):
-                frame(i)
-            for i in range(N - 1):
-                flows(i)
-    out = {"images": images, "depth": depth, "K": K, "poses": poses, "baseline": torch.tensor(STEREO_BASELINE),
-           "flow_forward": forward, "flow_backward": backward, "occlusion": occlusion, "moving_mask": moving}
-    out = {k: torch.from_numpy(a) if isinstance(a, np.ndarray) else a for k, a in out.items()}
-    if opts.stereo:
-        out["images_right"] = torch.from_numpy(images_right)
+    out = _render(seed, num_frames, height, width, opts)
     if key is not None:
         os.makedirs(cache_dir, exist_ok=True)
-        tmp = os.path.join(cache_dir, f".synthetic_{key}.{os.getpid()}.npz")
-        np.savez_compressed(tmp, **{k: v.numpy() for k, v in out.items()})
-        os.replace(tmp, path)
+        atomic_write(path, lambda f: np.savez_compressed(f, **{k: v.numpy() for k, v in out.items()}))
     return out
 
 
