@@ -43,6 +43,29 @@ def _refuse_double_backward(backward_op, op_name):
     torch.library.register_autograd(backward_op, backward, setup_context=lambda ctx, inputs, output: None)
 
 
+def _register_two_tensor_op(name):
+    """Fake kernel of the backward and autograd of an operator ``epc::name(a, b, scalar)`` whose backward
+    operator is ``name_backward(grad, a, b, scalar, need_a, need_b) -> (grad_a, grad_b)``."""
+    backward_op = getattr(torch.ops.epc, f"{name}_backward")
+
+    @torch.library.register_fake(f"epc::{name}_backward")
+    def _backward_fake(grad, a, b, scalar, need_a, need_b):
+        return _empty_unless(need_a, a), _empty_unless(need_b, b)
+
+    def setup(ctx, inputs, output):
+        a, b, ctx.scalar = inputs
+        ctx.save_for_backward(a, b)
+
+    def backward(ctx, grad):
+        a, b = ctx.saved_tensors
+        need = ctx.needs_input_grad[:2]
+        grads = backward_op(grad, a, b, ctx.scalar, *need)
+        return (*(_none_unless(n, g) for n, g in zip(need, grads)), None)
+
+    torch.library.register_autograd(f"epc::{name}", backward, setup_context=setup)
+    _refuse_double_backward(f"epc::{name}_backward", name)
+
+
 def _run_cpu(kernel, tensors, *args):
     """Runs a C++ kernel, computing bfloat16/float16 inputs in float32."""
     dtype = tensors[0].dtype
@@ -203,25 +226,7 @@ def _cost_volume_fake(f1, f2, max_displacement):
     return f1.new_empty((f1.shape[0], D * D, *f1.shape[2:]))
 
 
-@torch.library.register_fake("epc::cost_volume_backward")
-def _cost_volume_backward_fake(grad_out, f1, f2, max_displacement, need_f1, need_f2):
-    return _empty_unless(need_f1, f1), _empty_unless(need_f2, f2)
-
-
-def _cost_volume_setup(ctx, inputs, output):
-    f1, f2, ctx.max_displacement = inputs
-    ctx.save_for_backward(f1, f2)
-
-
-def _cost_volume_backward(ctx, grad_out):
-    f1, f2 = ctx.saved_tensors
-    need_f1, need_f2 = ctx.needs_input_grad[:2]
-    grad_f1, grad_f2 = torch.ops.epc.cost_volume_backward(grad_out, f1, f2, ctx.max_displacement, need_f1, need_f2)
-    return _none_unless(need_f1, grad_f1), _none_unless(need_f2, grad_f2), None
-
-
-torch.library.register_autograd("epc::cost_volume", _cost_volume_backward, setup_context=_cost_volume_setup)
-_refuse_double_backward("epc::cost_volume_backward", "cost_volume")
+_register_two_tensor_op("cost_volume")
 
 
 def cost_volume(f1, f2, max_displacement=4):
@@ -345,26 +350,7 @@ def _structural_cost_fake(image, synthesized, beta):
     return image.new_empty((image.shape[0], 1, *image.shape[2:]))
 
 
-@torch.library.register_fake("epc::structural_cost_backward")
-def _structural_cost_backward_fake(grad, image, synthesized, beta, need_image, need_synthesized):
-    return _empty_unless(need_image, image), _empty_unless(need_synthesized, synthesized)
-
-
-def _structural_cost_setup(ctx, inputs, output):
-    image, synthesized, ctx.beta = inputs
-    ctx.save_for_backward(image, synthesized)
-
-
-def _structural_cost_backward(ctx, grad):
-    image, synthesized = ctx.saved_tensors
-    need = ctx.needs_input_grad[:2]
-    grads = torch.ops.epc.structural_cost_backward(grad, image, synthesized, ctx.beta, *need)
-    return (*(_none_unless(n, g) for n, g in zip(need, grads)), None)
-
-
-torch.library.register_autograd("epc::structural_cost", _structural_cost_backward,
-                                setup_context=_structural_cost_setup)
-_refuse_double_backward("epc::structural_cost_backward", "structural_cost")
+_register_two_tensor_op("structural_cost")
 
 
 def structural_cost(image, synthesized, beta=SSIM_BETA):
