@@ -90,6 +90,14 @@ def fractional_flow(B, H, W, dtype, span=3, generator=None):
     return whole + frac
 
 
+# How many tests the run collected (tests/test_docs.py checks the count the docs state).
+COLLECTED = pytest.StashKey[int]()
+
+
+def pytest_collection_modifyitems(config, items):
+    config.stash[COLLECTED] = len(items)
+
+
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(1234)

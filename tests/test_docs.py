@@ -4,6 +4,7 @@ import os
 import re
 
 import pytest
+from conftest import COLLECTED
 
 from epc import config as cfg
 
@@ -59,10 +60,8 @@ def test_the_suites_size_is_stated_once_and_is_the_collected_count(request):
     for path, text in documents().items():
         if path != os.path.join("docs", "timings.md"):
             assert not re.search(r"\b\d[\d,]* tests\b", text), f"{path} states a test count"
-    session = request.session
     whole = [os.path.abspath(a) for a in request.config.args] in ([TESTS], [ROOT]) and \
-        not request.config.getoption("keyword") and not request.config.getoption("markexpr") and \
-        session.testscollected == len(session.items)
+        not request.config.getoption("keyword") and not request.config.getoption("markexpr")
     if not whole:
         pytest.skip("the count is checked when the whole suite runs")
-    assert int(stated[0].replace(",", "")) == session.testscollected
+    assert int(stated[0].replace(",", "")) == request.config.stash[COLLECTED]
